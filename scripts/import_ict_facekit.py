@@ -12,6 +12,8 @@ Output ``models/base/``:
   ``vertices, faces, uv, faces_uv, vertex_group (0 face, 1 head/neck), landmarks68,
   landmarks68_names, jaw_substitutes, ear_landmarks, ear_landmark_names, identity (K, N, 3),
   expression (E, N, 3), expression_names, boundary_neck``.
+* ``expressions.npz``: all 53 upstream expression shapes on the base vertices (mm), read by
+  ``load_base`` after jawOpen/mouthClose.
 * ``demo_extras.npz``: eyeballs (sclera + iris) and front teeth with the same modes; only the
   demo-data generator uses them, so synthetic scans see eyes and teeth as a scanner does.
 * ``LICENSE.ICT-FaceKit``: upstream license, kept with the data.
@@ -198,6 +200,10 @@ def main(argv=None):
         expression_names=np.array(keep_exp), boundary_neck=neck.astype(np.int32),
         source_commit=str(modes["source_commit"]), units="mm",
     )
+    # All 53 expression shapes (ARKit-style, weight 1 = full expression) on the base vertices, for
+    # the wrap's expression fit (``load_base`` merges them after jawOpen/mouthClose).
+    save_npz(out / "expressions.npz", expression=(modes["expression"][:, :N_BASE] * CM_TO_MM).astype(np.float32),
+             expression_names=np.array(exp_names), source_commit=str(modes["source_commit"]), units="mm")
     # Extras for the demo generator: eyeballs + front teeth, reindexed.
     ranges = [EYEBALLS] + FRONT_TEETH
     ids = np.concatenate([np.arange(a, b) for a, b in ranges])

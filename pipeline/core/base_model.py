@@ -13,6 +13,7 @@ import numpy as np
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 BASE_FILE = MODELS_DIR / "base" / "base_head.npz"
 EXTRAS_FILE = MODELS_DIR / "base" / "demo_extras.npz"
+EXPRESSIONS_FILE = MODELS_DIR / "base" / "expressions.npz"
 
 # iBUG-68 index groups.
 JAW = np.arange(0, 17)
@@ -35,7 +36,7 @@ class BaseHead:
     ear_landmarks: np.ndarray   # (2, 6): [right, left] x ear_landmark_names
     ear_landmark_names: tuple
     identity: np.ndarray        # (K, N, 3) mm per unit N(0,1) weight
-    expression: np.ndarray      # (E, N, 3) mm at weight 1
+    expression: np.ndarray      # (E, N, 3) mm at weight 1: jawOpen, mouthClose, then ICT's other 51
     expression_names: tuple
     boundary_neck: np.ndarray   # vertex indices on the neck opening
 
@@ -72,12 +73,21 @@ def load_base(path: str | Path = BASE_FILE) -> BaseHead:
     if not path.exists():
         raise FileNotFoundError(f"{path}: base model missing; run scripts/import_ict_facekit.py")
     d = np.load(path)
+    expression, names = d["expression"], [str(n) for n in d["expression_names"]]
+    if path == BASE_FILE and EXPRESSIONS_FILE.exists():
+        # ICT's 53 expression shapes (ARKit blendshapes, weight 1 = full expression), appended
+        # after the two the base file keeps, so the first two indices stay jawOpen, mouthClose
+        # (the demo generator indexes the demo extras' two shapes by those positions).
+        e = np.load(EXPRESSIONS_FILE)
+        more = [i for i, n in enumerate(str(n) for n in e["expression_names"]) if n not in names]
+        expression = np.concatenate([expression, e["expression"][more]])
+        names += [str(e["expression_names"][i]) for i in more]
     return BaseHead(
         vertices=d["vertices"], faces=d["faces"], uv=d["uv"], faces_uv=d["faces_uv"],
         vertex_group=d["vertex_group"], landmarks68=d["landmarks68"], jaw_substitutes=d["jaw_substitutes"],
         ear_landmarks=d["ear_landmarks"], ear_landmark_names=tuple(str(n) for n in d["ear_landmark_names"]),
-        identity=d["identity"], expression=d["expression"],
-        expression_names=tuple(str(n) for n in d["expression_names"]), boundary_neck=d["boundary_neck"],
+        identity=d["identity"], expression=expression, expression_names=tuple(names),
+        boundary_neck=d["boundary_neck"],
     )
 
 
