@@ -75,15 +75,29 @@ def setup_logging(verbose: int = 0, quiet: bool = False, logfile: str | None = N
                         datefmt="%H:%M:%S", handlers=handlers, force=True)
 
 
+def _terminate(signum, frame):  # noqa: ARG001
+    # SIGTERM (Snakemake cancelling a job, a SLURM time limit) unwinds like Ctrl-C, so every
+    # atomic writer's `finally` removes its temp file.
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    import threading
+
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(getattr(args, "verbose", 0), getattr(args, "quiet", False))
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminate)
     try:
         rc = args.func(args)
     except KeyboardInterrupt:
         print(f"scan3dmm {args.stage}: interrupted", file=sys.stderr)
         return 130
+    except PermissionError as exc:
+        print(f"scan3dmm {args.stage}: error: {exc}", file=sys.stderr)
+        return 1
     except Exception as exc:  # noqa: BLE001 - one-line reason, non-zero exit
         from .core.status import one_line
 

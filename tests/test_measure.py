@@ -230,7 +230,7 @@ def test_cli_bind_edit_measure(tmp_path, base, data, ms):
 
 
 def test_workflow_rule_is_wired(tmp_path):
-    """Dry run: the group's binding report is built by bind_measurements from build_model's model."""
+    """Dry run: the group's binding record is built by bind_measurements from build_model's record."""
     import subprocess
     import sys
     from pathlib import Path
@@ -239,7 +239,7 @@ def test_workflow_rule_is_wired(tmp_path):
     out = tmp_path / "out"
     cfg = tmp_path / "config.yaml"
     cfg.write_text(f"out: {out}\ninput:\n  demo:\n    n_scans: 4\n")
-    r = subprocess.run([sys.executable, "-m", "snakemake", "-n", "-p", str(out / "measure" / "female" / "report.html"),
+    r = subprocess.run([sys.executable, "-m", "snakemake", "-n", "-p", str(out / "measure" / "female" / "status.json"),
                         "--snakefile", str(root / "Snakefile"), "--directory", str(root), "--cores", "1",
                         "--configfile", str(cfg)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]

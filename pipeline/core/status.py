@@ -101,6 +101,66 @@ def one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
+OUTPUTS_MANIFEST = ".outputs.json"   # the files the last run wrote (Snakemake may delete status.json)
+
+
+def check_writable(out_dir: Path) -> None:
+    """Create ``out_dir`` and prove a file can be written there, before any work is done."""
+    import tempfile
+
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out_dir, prefix=".probe.", delete=True):
+            pass
+    except OSError as exc:
+        raise PermissionError(f"{out_dir}: output folder is not writable ({exc.strerror or exc})") from None
+
+
+def _previous_outputs(out_dir: Path, stage: str) -> tuple[set[Path], list[str]]:
+    """Files a previous run of ``stage`` recorded in ``out_dir`` (its record and the manifest),
+    and which of those two files belong to that stage (another stage's record is left alone:
+    a folder may hold the input of this stage)."""
+    found: set[Path] = set()
+    mine = []
+    for name in ("status.json", OUTPUTS_MANIFEST):
+        path = out_dir / name
+        if not path.is_file():
+            continue
+        try:
+            data = read_json(path)
+        except Exception:  # noqa: BLE001 - an unreadable old record is simply replaced
+            mine.append(name)
+            continue
+        if not isinstance(data, dict) or data.get("stage") != stage:
+            continue
+        mine.append(name)
+        outs = data.get("outputs", {})
+        for rel in (outs.values() if isinstance(outs, dict) else outs):
+            if isinstance(rel, str):
+                found.add(out_dir / rel)
+    return found, mine
+
+
+def remove_stale_outputs(out_dir: Path, stage: str) -> list[str]:
+    """Delete what a previous run of ``stage`` wrote into ``out_dir`` (files inside the folder
+    only) and its record, so a rerun that fails or is killed never leaves the old outputs
+    beside a new record: outputs and record are one unit."""
+    root = out_dir.resolve()
+    removed = []
+    found, mine = _previous_outputs(out_dir, stage)
+    for path in sorted(found):
+        try:
+            inside = path.resolve().is_relative_to(root)
+        except OSError:
+            inside = False
+        if inside and path.is_file():
+            path.unlink()
+            removed.append(path.name)
+    for name in mine:
+        (out_dir / name).unlink(missing_ok=True)
+    return removed
+
+
 def run_stage(stage: str, scan: str, out_dir: str | Path, fn: Callable[[StageStatus], None],
               record_failure: bool = False) -> StageStatus:
     """Run ``fn(status)`` for one scan, timing it and writing ``status.json``.
@@ -108,9 +168,17 @@ def run_stage(stage: str, scan: str, out_dir: str | Path, fn: Callable[[StageSta
     ``fn`` fills ``status.outputs`` and ``status.metrics``. On an exception the record gets
     ``ok=False`` and the one-line reason; with ``record_failure`` the failure is only recorded
     (workflow mode, the build goes on), otherwise it is re-raised after recording.
+
+    Before the work: the output folder must be writable (checked first, so an unwritable folder
+    fails in milliseconds and names the folder), and what a previous run recorded there is
+    removed (``remove_stale_outputs``). Besides ``status.json`` a hidden manifest lists the
+    outputs, because Snakemake deletes a job's declared output (the record) when it starts it.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    check_writable(out_dir)
+    stale = remove_stale_outputs(out_dir, stage)
+    if stale:
+        log.debug("%s %s: removed %d outputs of the previous run", stage, scan, len(stale))
     st = StageStatus(stage=stage, scan=scan)
     t0 = time.perf_counter()
     try:
@@ -121,11 +189,18 @@ def run_stage(stage: str, scan: str, out_dir: str | Path, fn: Callable[[StageSta
         log.error("%s %s failed: %s", stage, scan, st.reason)
         log.debug("%s", traceback.format_exc())
         st.seconds = round(time.perf_counter() - t0, 3)
+        # what the failed run wrote before failing is not an output
+        for rel in st.outputs.values():
+            if isinstance(rel, str) and (out_dir / rel).resolve().is_relative_to(out_dir.resolve()):
+                (out_dir / rel).unlink(missing_ok=True)
+        st.outputs = {}
         st.write(out_dir)
         if not record_failure:
             raise
         return st
     st.seconds = round(time.perf_counter() - t0, 3)
+    write_json(out_dir / OUTPUTS_MANIFEST, {"stage": stage, "scan": scan,
+                                            "outputs": [v for v in st.outputs.values() if isinstance(v, str)]})
     st.write(out_dir)
     log.info("%s %s done in %.1f s", stage, scan, st.seconds)
     return st

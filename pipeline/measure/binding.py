@@ -75,6 +75,11 @@ class MeasurementBinding:
         self.mean_, self.scale_ = M.mean(0), np.maximum(M.std(0), 1e-6)
         for j in range(J):
             c = self.columns_[j]
+            if len(c) == 0:
+                # the measurement's parts kept no eigenvector (a small group): nothing to regress
+                # on, so the binding predicts the training mean with the training spread
+                self.sigma_[j] = self.scale_[j]
+                continue
             f = std[c] / std[c].max()                   # score scaling, relative
             reg = RidgeCV(alphas=self.alphas, store_cv_results=True).fit(W[:, c] * f, M[:, j])
             self.coef_[j, c], self.intercept_[j], self.alpha_[j] = reg.coef_ * f, reg.intercept_, reg.alpha_

@@ -36,7 +36,7 @@ def register(subparsers) -> None:
 
     b = subparsers.add_parser("bind-measurements", help="bind measurements to a model's part coefficients, "
                                                         "select the useful ones, report")
-    b.add_argument("model", help="model.npz written by build-model")
+    b.add_argument("model", help="model.npz written by build-model, or its status.json / folder")
     b.add_argument("inputs", nargs="+", help="the group's stabilize status.json files (or folders)")
     b.add_argument("--val", nargs="*", default=None,
                    help="validation scans (default: the model's val_scans)")
@@ -145,10 +145,30 @@ def _measure(args, st) -> None:
     st.outputs = {"measurements": "measurements.json", "csv": "measurements.csv"}
 
 
+def holdout_split(scans: list[str], fraction: float = 0.2, min_train: int = 3) -> tuple[np.ndarray, str]:
+    """A validation split for a group that has none: every 5th head (sorted by name, so the split
+    is reproducible), as long as >= ``min_train`` heads remain for training; else no
+    validation heads (the binding is then fitted on all heads and not scored)."""
+    order = np.argsort(scans)
+    n_val = int(np.floor(len(scans) * fraction))
+    while n_val and len(scans) - n_val < min_train:
+        n_val -= 1
+    is_val = np.zeros(len(scans), bool)
+    if n_val:
+        step = len(scans) / n_val
+        is_val[order[(np.arange(n_val) * step + step - 1).astype(int)]] = True
+        return is_val, (f"no validation heads given: held out {n_val} of {len(scans)} "
+                        f"({', '.join(sorted(np.asarray(scans)[is_val]))}) for scoring")
+    return is_val, (f"no validation heads given and only {len(scans)} heads: bound on all of them, "
+                    "selection not scored on held-out heads")
+
+
 def run_bind(args: argparse.Namespace) -> int:
     from ..core.status import run_stage
 
-    group = args.group or Path(args.model).parent.name
+    from ..model.cli import _group_of
+
+    group = args.group or _group_of(args.model)
     run_stage("measure", group, args.out, lambda st: _bind(args, st, group), record_failure=args.record_failure)
     return 0
 
@@ -158,6 +178,7 @@ def _bind(args, st, group) -> None:
 
     from ..core.base_model import load_base
     from ..core.io import write_text
+    from ..core.status import StageError
     from ..model.build import load_heads
     from ..model.model import load_model
     from .build import bind_measurements, save_binding
@@ -172,8 +193,13 @@ def _bind(args, st, group) -> None:
     scans, heads, skipped = load_heads(args.inputs, base.n_vertices)
     val = set(args.val) if args.val is not None else {str(s) for s in model.extra.get("val_scans", [])}
     is_val = np.array([s in val for s in scans], bool)
+    split_note = None
+    if not is_val.any():
+        is_val, split_note = holdout_split(scans)
+        log.warning("group %s: %s", group, split_note)
     if (~is_val).sum() < 3:
-        raise ValueError(f"group {group}: {(~is_val).sum()} usable training heads ({len(skipped)} skipped); need >= 3")
+        raise StageError(f"group {group}: measurements not bound, only {(~is_val).sum()} usable training heads "
+                         f"({len(skipped)} failed upstream); the binding needs >= 3")
     space = PartSubspace(model)
     res = bind_measurements(space, ms, base, heads[~is_val], heads[is_val], args.min_r2, args.select_tol)
     out = Path(args.out)
@@ -197,10 +223,12 @@ def _bind(args, st, group) -> None:
     write_binding_report(out / "report.html", group, ms, res, space, model.n_eigenvectors, edits, mets, model.faces,
                          seconds={"bind_s": round(bind_s, 2), "edits_s": round(sum(r.seconds for r in edits), 2)})
     sc = res.binding.score(res.W_val, res.M_val) if len(res.W_val) else None
+    if split_note:
+        st.metrics["split"] = split_note
     st.outputs = {"binding": "binding.npz", "selection": "selection.csv", "report": "report.html"}
-    st.metrics = {"group": group, "n_train": int((~is_val).sum()), "n_val": int(is_val.sum()), "skipped": skipped,
+    st.metrics = st.metrics | {"group": group, "n_train": int((~is_val).sum()), "n_val": int(is_val.sum()), "skipped": skipped,
                   "selected": hold, "r2_source": res.selection["r2_source"],
-                  "median_r2_val": float(np.nanmedian(sc["r2"])) if sc else None,
+                  "median_r2_val": float(np.nanmedian(sc["r2"])) if sc and np.isfinite(sc["r2"]).any() else None,
                   "demo_edit_max_error": max((m["max_error"] for m in mets), default=None),
                   "demo_edits_within_0.1": int(sum(m["max_error"] <= 0.1 for m in mets)),
                   "bind_seconds": round(bind_s, 2)}

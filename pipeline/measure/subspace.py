@@ -75,6 +75,8 @@ class PartSubspace:
             d = int(self.label[v])
             li = self._local[d][v]
             mean[i] = m.means[d].reshape(-1, 3)[li]
+            if self.ks[d] == 0:  # a part that kept no eigenvector (small group): fixed at its mean
+                continue
             E = m.eigenvectors[d].reshape(self.ks[d], -1, 3)[:, li] * m.std[d][:, None]
             basis[self.offsets[d]:self.offsets[d + 1], i] = E
         return mean, basis

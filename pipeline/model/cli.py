@@ -40,7 +40,7 @@ def register(subparsers) -> None:
     p.set_defaults(func=run_build)
 
     e = subparsers.add_parser("export-model", help="export a model as GLB with one morph target per eigenvector")
-    e.add_argument("model", help="model.npz written by build-model")
+    e.add_argument("model", help="model.npz written by build-model, or its status.json / folder")
     e.add_argument("--max-per-part", type=int, default=None, help="export at most this many modes per part")
     e.add_argument("--glb", default=None, help="where to write the GLB (default DIR/model.glb)")
     add_common(e)
@@ -59,6 +59,7 @@ def run_export(args: argparse.Namespace) -> int:
     from .model import load_model
 
     out = Path(args.out)
+    name = _group_of(args.model)
 
     def fn(st):
         model = load_model(args.model)
@@ -69,8 +70,16 @@ def run_export(args: argparse.Namespace) -> int:
         st.metrics = {"morph_targets": int(sum(min(k, args.max_per_part or k) for k in model.n_eigenvectors)),
                       "bytes": path.stat().st_size}
 
-    run_stage("export-model", Path(args.model).parent.name, out, fn, args.record_failure)
+    run_stage("export-model", name, out, fn, args.record_failure)
     return 0
+
+
+def _group_of(model_input: str) -> str:
+    """The group a model input stands for: a record's ``scan`` field, else the model's folder."""
+    from ..core.status import scan_id_of
+
+    p = Path(model_input)
+    return scan_id_of(p) if (p.is_dir() or p.name == "status.json") else p.parent.name
 
 
 def _relative(path: Path, folder: Path) -> str:
@@ -108,6 +117,7 @@ def _build(args, st) -> None:
 
     from ..core.base_model import load_base
     from ..core.io import write_text
+    from ..core.status import StageError
     from .build import BuildParams, build_model, load_heads
     from .compare import baseline_curves
     from .evaluate import compare_curves
@@ -119,7 +129,10 @@ def _build(args, st) -> None:
     parts = load_parts(args.parts or PARTS_FILE, base.n_vertices)
     scans, heads, skipped = load_heads(args.inputs, base.n_vertices)
     if len(scans) < 3:
-        raise ValueError(f"group {args.group}: only {len(scans)} usable heads ({len(skipped)} skipped); need >= 3")
+        # Not an error of the build: a group too small for a PCA model is recorded and skipped.
+        st.metrics = {"group": args.group, "n_heads": len(scans), "skipped": skipped}
+        raise StageError(f"group {args.group}: model not built, only {len(scans)} usable heads "
+                         f"({len(skipped)} failed upstream); a part-based model needs >= 3")
     is_val = np.array([s in set(args.val) for s in scans])
     unknown = sorted(set(args.val) - set(scans))
     if unknown:

@@ -75,8 +75,24 @@ class PartBasedModel:
         return save_npz(path, **arrays)
 
 
-def load_model(path: str | Path) -> PartBasedModel:
+def model_path_of(path: str | Path) -> Path:
+    """The model file an input stands for: a ``model.npz`` itself, or a build-model record
+    (``status.json`` or its folder), whose ``outputs["model"]`` names the file. A failed record
+    raises ``UpstreamFailed`` ("upstream model failed: <reason>")."""
+    from ..core.status import require_ok
+
     path = Path(path)
+    if path.is_dir() or path.name == "status.json":
+        st, folder = require_ok(path)
+        if "model" not in st.outputs:
+            raise ValueError(f"{path}: record of stage {st.stage} names no model file")
+        return (folder / st.outputs["model"]).resolve()
+    return path
+
+
+def load_model(path: str | Path) -> PartBasedModel:
+    """Load a model file (``model.npz``) or the model a build-model record names."""
+    path = model_path_of(path)
     d = load_npz(path, "part-based model", "part_names")
     names = tuple(str(n) for n in d["part_names"])
     parts = Parts(label=d["label"].astype(int), hops=d["hops"], beta=d["beta"], weight=d["weight"],

@@ -60,10 +60,15 @@ def collect_records(out: str | Path, stages=SCAN_STAGES) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["scan", "stage", "order", "ok", "reason", "seconds", "metrics"])
 
 
+MISSING = "no record: the stage was interrupted or has not run for this scan"
+
+
 def qa_table(records: pd.DataFrame, stages=SCAN_STAGES) -> pd.DataFrame:
-    """One row per scan: a column per stage ('ok', 'FAILED', or '' when not run yet), the root
-    cause (first failing stage and its reason), the furthest stage reached, total seconds and
-    a few key metrics."""
+    """One row per scan: a column per stage ('ok', 'FAILED', or 'missing' when the build ran
+    that stage for other scans but this scan has no record, e.g. a job killed after Snakemake
+    removed its old record), the root cause (first failing or missing stage and its reason),
+    the furthest stage reached, total seconds and a few key metrics. A missing record is never
+    a pass."""
     names = [s for s, _ in stages]
     present = [s for s in names if s in set(records["stage"])]
     out = []
@@ -71,15 +76,20 @@ def qa_table(records: pd.DataFrame, stages=SCAN_STAGES) -> pd.DataFrame:
         grp = grp.sort_values("order")
         by_stage = {r.stage: r for r in grp.itertuples()}
         row = {"scan": scan}
+        first = None   # (stage, reason) of the root cause
         for s in present:
             r = by_stage.get(s)
-            row[s] = "" if r is None else ("ok" if r.ok else "FAILED")
-        failed = grp[~grp["ok"]]
-        first = failed.iloc[0] if len(failed) else None
+            if r is None:
+                row[s] = "missing"
+                first = first or (s, MISSING)
+            else:
+                row[s] = "ok" if r.ok else "FAILED"
+                if not r.ok:
+                    first = first or (s, r.reason)
         ok_stages = grp[grp["ok"]]["stage"].tolist()
         row["ok"] = first is None
-        row["failed stage"] = "" if first is None else first["stage"]
-        row["reason"] = "" if first is None else first["reason"]
+        row["failed stage"] = "" if first is None else first[0]
+        row["reason"] = "" if first is None else first[1]
         row["reached"] = ok_stages[-1] if ok_stages else ""
         row["seconds"] = round(float(grp["seconds"].sum()), 1)
         for stage, key, col in KEY_METRICS:
@@ -89,6 +99,26 @@ def qa_table(records: pd.DataFrame, stages=SCAN_STAGES) -> pd.DataFrame:
                 row[col] = v
         out.append(row)
     return pd.DataFrame(out)
+
+
+# Per-group records (one per model group): (stage, glob under OUT).
+GROUP_STAGES = [("model", "model/*/status.json"), ("export", "model/*/export/status.json"),
+                ("measure", "measure/*/status.json")]
+
+
+def group_records(out: str | Path) -> pd.DataFrame:
+    """One row per group-level record (model build, engine export, measurement binding)."""
+    out = Path(out)
+    rows = []
+    for stage, pattern in GROUP_STAGES:
+        for path in sorted(out.glob(pattern)):
+            try:
+                rec = read_json(path)
+            except Exception as exc:  # noqa: BLE001
+                rec = {"ok": False, "reason": f"unreadable record {path}: {exc}"}
+            rows.append({"group": rec.get("scan") or path.parent.name, "stage": stage, "ok": bool(rec.get("ok")),
+                         "reason": rec.get("reason") or "", "seconds": float(rec.get("seconds") or 0.0)})
+    return pd.DataFrame(rows, columns=["group", "stage", "ok", "reason", "seconds"])
 
 
 def stage_summary(records: pd.DataFrame, stages=SCAN_STAGES) -> pd.DataFrame:
@@ -154,6 +184,10 @@ def write_summary(out: str | Path, html_path: str | Path, csv_path: str | Path |
         rep.table(failed[["scan", "failed stage", "reason", "reached"]])
     else:
         rep.text("None: every scan passed every stage that ran.")
+    groups = group_records(out)
+    if len(groups):
+        rep.section("Models and measurement bindings (per group)")
+        rep.table(groups, fail_column="ok", float_format="{:.1f}")
     rep.section("Reports")
     links = []
     for p in find_reports(out):

@@ -40,6 +40,9 @@ else:
     SCAN_META = {p.stem: {"group": "all", "split": "train"} for p in _files}
     RAW = {p.stem: str(p.resolve()) for p in _files}
 
+# Demo-only examples (rig bodies, the map-edit example) run in the demo build or when asked for.
+RUN_EXAMPLES = INPUT_MODE == "demo" if config.get("examples") is None else bool(config["examples"])
+
 wildcard_constraints:
     scan="|".join(map(re.escape, SCANS)) if SCANS else "NONE",
 

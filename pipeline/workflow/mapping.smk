@@ -55,4 +55,6 @@ rule map_edit:
         " --mu {params.p[mu]} --max-iter {params.p[max_iter]} --out {params.folder} --record-failure > {log} 2>&1"
 
 
-ALL_TARGETS += expand(f"{OUT}/map_edit/{{name}}/status.json", name=list(MAP_EXAMPLES) + list(MAP_EDITS))
+# The ground-truth examples are demo examples (config `examples`); edits the user lists always run.
+ALL_TARGETS += expand(f"{OUT}/map_edit/{{name}}/status.json",
+                      name=(list(MAP_EXAMPLES) if RUN_EXAMPLES else []) + list(MAP_EDITS))

@@ -2,7 +2,8 @@
 #   bind_measurements : per group: measure the group's heads, fit the measurement -> part-coefficient
 #                       binding on the training heads, score on the validation heads, select the
 #                       measurements per part, demo edits of the mean head
-#                       -> {OUT}/measure/{group}/binding.npz, selection.csv, report.html, status.json
+#                       -> {OUT}/measure/{group}/status.json (the record; binding.npz, selection.csv,
+#                          report.html beside it; a failed model or too few heads: ok false and why)
 # Editing is interactive (`scan3dmm edit-face MODEL --binding BINDING --set nose_width=+3mm --out DIR`),
 # so it is not a default target.
 
@@ -21,11 +22,9 @@ if has_rule("build_model"):
 
     rule bind_measurements:
         input:
-            model=rules.build_model.output.model,
+            model=rules.build_model.output.status,
             statuses=_measure_statuses,
         output:
-            binding=f"{OUT}/measure/{{group}}/binding.npz",
-            report=f"{OUT}/measure/{{group}}/report.html",
             status=f"{OUT}/measure/{{group}}/status.json",
         params:
             val=_measure_val,
@@ -38,6 +37,6 @@ if has_rule("build_model"):
             f"{LOGS}/bind_measurements/{{group}}.log",
         shell:
             "scan3dmm bind-measurements {input.model} {input.statuses} --group {wildcards.group} --val {params.val} "
-            "{params.opts} --out {OUT}/measure/{wildcards.group} > {log} 2>&1"
+            "{params.opts} --out {OUT}/measure/{wildcards.group} --record-failure > {log} 2>&1"
 
-    ALL_TARGETS.extend(f"{OUT}/measure/{g}/report.html" for g in sorted({SCAN_META[s]["group"] for s in SCANS}))
+    ALL_TARGETS.extend(f"{OUT}/measure/{g}/status.json" for g in sorted({SCAN_META[s]["group"] for s in SCANS}))

@@ -1,19 +1,21 @@
 # Rules of the model stage: part-based 3D morphable model (thesis Chapter 4).
 #   model_parts : base-mesh parts + transition rings      -> {OUT}/model/parts.npz (+ parts.png)
 #   build_model : per group (SCAN_META group): per-part alignment + PCA, eigenvector selection,
-#                 Laplacian-blended mean, report   -> {MODELS_DIR}/{group}/model.npz (the model file)
-#                                                     {OUT}/model/{group}/report.html, status.json
+#                 Laplacian-blended mean, report   -> {OUT}/model/{group}/status.json (the record),
+#                                                     report.html, and the model file
+#                                                     {MODELS_DIR}/{group}/model.npz
 #   export_model: the group's model as GLB            -> {MODELS_DIR}/{group}/model.glb
-# MODELS_DIR is config model.models_dir (default "models", i.e. models/<group>/ beside models/base/,
-# as issue 5 asks; models/.gitignore keeps the built group folders out of git). Reports, status
-# records and logs stay under OUT with the other stages' records (qa-summary reads them there).
+# MODELS_DIR is config model.models_dir (default {OUT}/models: build outputs stay in the build's
+# output folder). A group's record is the rule output, as for per-scan stages: a group with too
+# few usable heads records ok: false and why (the model file is then absent), export and
+# measurement binding fail alone with "upstream model failed", and the build summary still runs.
 # PCA, selection and blending are one rule per group: they share the aligned heads in memory and
 # take seconds, so separate rules would only add intermediate files.
 # Inputs are the stabilize records; failed scans (ok: false) are skipped and listed in
 # {OUT}/model/{group}/status.json (metrics.skipped) and the report.
 
 MODEL_CFG = config.get("model", {})
-MODELS_DIR = MODEL_CFG.get("models_dir", "models")
+MODELS_DIR = MODEL_CFG.get("models_dir") or os.path.join(OUT, "models")
 MODEL_GROUPS = sorted({SCAN_META[s]["group"] for s in SCANS})
 _reserved = sorted({"base", "vendor"} & set(MODEL_GROUPS))
 if _reserved:   # models/base and models/vendor hold tracked source data
@@ -44,8 +46,6 @@ rule build_model:
         statuses=_model_statuses,
         parts=rules.model_parts.output.parts,
     output:
-        model=f"{MODELS_DIR}/{{group}}/model.npz",
-        report=f"{OUT}/model/{{group}}/report.html",
         status=f"{OUT}/model/{{group}}/status.json",
     params:
         val=_model_val,
@@ -59,25 +59,25 @@ rule build_model:
         f"{LOGS}/build_model/{{group}}.log",
     shell:
         "scan3dmm build-model {input.statuses} --group {wildcards.group} --parts {input.parts} {params.opts} "
-        "--out {OUT}/model/{wildcards.group} --model {output.model} --val {params.val} > {log} 2>&1"
+        "--out {OUT}/model/{wildcards.group} --model {MODELS_DIR}/{wildcards.group}/model.npz --val {params.val} "
+        "--record-failure > {log} 2>&1"
 
 
-ALL_TARGETS.extend(f"{OUT}/model/{g}/report.html" for g in MODEL_GROUPS)
+ALL_TARGETS.extend(f"{OUT}/model/{g}/status.json" for g in MODEL_GROUPS)
 
 
 # Engine export: the group's model as GLB next to the model file, one morph target per
 # eigenvector (+1 sigma, exact blended shape per mode; see pipeline/model/export.py).
 rule export_model:
     input:
-        model=rules.build_model.output.model,
+        model=rules.build_model.output.status,
     output:
-        glb=f"{MODELS_DIR}/{{group}}/model.glb",
         status=f"{OUT}/model/{{group}}/export/status.json",
     log:
         f"{LOGS}/export_model/{{group}}.log",
     shell:
-        "scan3dmm export-model {input.model} --glb {output.glb} --out {OUT}/model/{wildcards.group}/export "
-        "> {log} 2>&1"
+        "scan3dmm export-model {input.model} --glb {MODELS_DIR}/{wildcards.group}/model.glb "
+        "--out {OUT}/model/{wildcards.group}/export --record-failure > {log} 2>&1"
 
 
-ALL_TARGETS.extend(f"{MODELS_DIR}/{g}/model.glb" for g in MODEL_GROUPS)
+ALL_TARGETS.extend(f"{OUT}/model/{g}/export/status.json" for g in MODEL_GROUPS)

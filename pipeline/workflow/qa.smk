@@ -1,7 +1,11 @@
 # Build summary: the QA table of every scan through every per-scan stage (which failed, in which
 # stage, why) and an index page linking every report. Runs last: its inputs are every default
 # target declared so far, so it sees the whole build.
-_QA_INPUTS = list(ALL_TARGETS)
+# Every per-scan record is an input too: a record that is missing (a job killed after Snakemake
+# removed its old record) is rebuilt by the next run instead of being passed over.
+_QA_RECORDS = [os.path.join(OUT, stage, s, "status.json")
+               for stage in ("clean", "landmarks", "wrap", "texture", "stabilize") if has_rule(stage) for s in SCANS]
+_QA_INPUTS = list(ALL_TARGETS) + _QA_RECORDS
 
 
 rule qa_summary:

@@ -1,4 +1,4 @@
-# Rules of the rig stage (owned by that stage's developer).
+# Rules of the rig stage.
 # Rig transfer (thesis ch. 2): the MakeHuman rig onto morphed, remeshed bodies -> skinned GLBs.
 RIG = config["rig"]
 RIG_DEMO = {t["name"]: t for t in RIG["demo_targets"]}
@@ -43,4 +43,6 @@ rule rig_transfer:
         " {params.validate} --back-and-forth --out {params.folder} --record-failure > {log} 2>&1"
 
 
-ALL_TARGETS += expand(f"{OUT}/rig/{{name}}/status.json", name=list(RIG_DEMO))
+# The rig bodies are demo examples: built by default only in the demo build (config `examples`).
+if RUN_EXAMPLES:
+    ALL_TARGETS += expand(f"{OUT}/rig/{{name}}/status.json", name=list(RIG_DEMO))
