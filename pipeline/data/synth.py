@@ -289,9 +289,25 @@ def add_junk(mesh: trimesh.Trimesh, rng: np.random.Generator) -> tuple[trimesh.T
     return out, counts
 
 
+def eye_hole_mask(points: np.ndarray, landmarks68: np.ndarray, side: str, radius_mm: float) -> np.ndarray:
+    """True for points within ``radius_mm`` (3D, base frame) of the centre of one eye's six iBUG
+    landmarks (``side`` "right" = the subject's right eye, iBUG 36-41; "left" = 42-47): the hole
+    a scanner leaves across a specular eye or a pair of glasses."""
+    sl = {"right": slice(36, 42), "left": slice(42, 48)}[side]
+    return np.linalg.norm(points - landmarks68[sl].mean(0), axis=1) < radius_mm
+
+
 def make_scan(index: int, seed: int = 0, n_scans: int = 40, cfg: SynthConfig | None = None,
-              base: BaseHead | None = None) -> SynthScan:
-    """Deterministic synthetic raw scan number ``index`` of a dataset with ``seed``."""
+              base: BaseHead | None = None, expression: dict | None = None, eye_hole: str | None = None,
+              eye_hole_radius_mm: float = 18.0) -> SynthScan:
+    """Deterministic synthetic raw scan number ``index`` of a dataset with ``seed``.
+
+    Options (the defaults give the demo scans, bit-identical): ``expression`` ({ICT expression
+    name: weight}) replaces the random ``jawOpen`` draw (the draw is still made, so the rest of
+    the scan uses the same random numbers); the eyeballs and teeth follow the same weights.
+    ``eye_hole`` ("left"/"right") removes every sample within ``eye_hole_radius_mm`` of that
+    eye's centre (``eye_hole_mask``). With either option the ground truth also holds
+    ``expression_names``/``expression_weights`` and ``eye_hole``/``eye_hole_radius_mm``."""
     cfg = cfg or SynthConfig()
     base = base or load_base()
     extras = load_demo_extras()
@@ -306,11 +322,21 @@ def make_scan(index: int, seed: int = 0, n_scans: int = 40, cfg: SynthConfig | N
     w[:4] += (1 if group == "male" else -1) * cfg.group_offset
     jaw = float(rng.uniform(*cfg.jaw_open_range)) if rng.random() < cfg.open_mouth_fraction else 0.0
     expr = {"jawOpen": jaw} if jaw > 0 else {}
+    if expression is not None:
+        expr = {k: float(v) for k, v in expression.items() if float(v) != 0.0}
+        jaw = float(expr.get("jawOpen", 0.0))
     V = base.shape(w, expr)
     V_closed = base.shape(w)
     # Extras (eyeballs, front teeth) follow the same identity and expression.
     EV = extras["vertices"].astype(float) + np.tensordot(w, extras["identity"][:K], axes=1)
-    if jaw > 0:
+    if expression is not None:
+        # The extras carry only the first expression shapes (jawOpen, mouthClose): eyeballs and
+        # teeth do not move with the other, skin-only shapes.
+        for name, wt in expr.items():
+            k = list(base.expression_names).index(name)
+            if k < len(extras["expression"]):
+                EV += wt * extras["expression"][k]
+    elif jaw > 0:
         EV += jaw * extras["expression"][list(base.expression_names).index("jawOpen")]
     iris_rgb = rng.uniform(30, 110) * np.array([1.0, 0.8, 0.6])  # brown to hazel
     ecol = paint_eyes(EV, extras["part"], iris_rgb)
@@ -327,6 +353,8 @@ def make_scan(index: int, seed: int = 0, n_scans: int = 40, cfg: SynthConfig | N
     vis[vis] = seen_from_front(head, p2[vis])
     pts, nrm, c = np.r_[p1, p2[vis]], np.r_[n1, n2[vis]], np.r_[c1, c2[vis]]
     drop = _hole_mask(base, V, pts, nrm, rng)
+    if eye_hole is not None:
+        drop |= eye_hole_mask(pts, V[base.landmarks68], eye_hole, eye_hole_radius_mm)
     pts, nrm, c = pts[~drop], nrm[~drop], c[~drop]
     sigma = float(rng.uniform(*cfg.noise_mm))
     pts = pts + nrm * rng.normal(scale=sigma, size=(len(pts), 1))
@@ -359,6 +387,12 @@ def make_scan(index: int, seed: int = 0, n_scans: int = 40, cfg: SynthConfig | N
         "identity": w, "jaw_open": jaw, "scan_from_base": T, "unit": unit, "to_mm": 1.0 / s,
         "noise_sigma_mm": sigma, "group": group,
     }
+    if expression is not None:
+        gt["expression_names"] = np.array(sorted(expr), dtype=str)
+        gt["expression_weights"] = np.array([expr[k] for k in sorted(expr)], float)
+    if eye_hole is not None:
+        gt["eye_hole"] = eye_hole
+        gt["eye_hole_radius_mm"] = float(eye_hole_radius_mm)
     log.info("%s: %s, %d vertices, %s, jawOpen %.2f, noise %.2f mm", scan_id, group, len(surf.vertices), unit,
              jaw, sigma)
     return SynthScan(scan_id, surf, group, split, unit, gt, injected)
