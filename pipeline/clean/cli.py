@@ -2,14 +2,17 @@
 
 ``clean`` writes ``DIR/clean.ply`` (vertex colours) or ``DIR/clean.obj`` + ``.mtl`` + texture
 (textured scans), in millimetres, a thumbnail ``DIR/thumbnail.png`` and ``DIR/status.json``
-(metrics: unit, to_mm, raw_to_clean, defect counts before/after). SCAN is a mesh file or a
-demo-data ``status.json``.
+(metrics: unit, to_mm, raw_to_clean, defect counts before/after, ``colour`` (texture / vertex /
+none) and ``warnings``, e.g. a texture file the MTL names but that is missing: the scan is then
+cleaned grey and the record says so). SCAN is a mesh file or a demo-data ``status.json``.
+A textured scan keeps one texture: several materials' images are packed into one atlas
+(``core.colour.pack_atlas``) and written as ``clean.png`` or ``clean.jpg`` beside ``clean.obj``,
+referenced by ``clean.mtl``.
 """
 from __future__ import annotations
 
 import argparse
 import logging
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -31,21 +34,20 @@ def resolve_input(path: str | Path) -> tuple[Path, str]:
     return p, scan_id_of(p)
 
 
-def save_meshset(ms, path: Path) -> None:
-    """Atomic save of the current pymeshlab mesh; textures referenced by an OBJ are copied."""
+def save_meshset(ms, path: Path, colour: dict | None = None) -> None:
+    """Atomic save of the current pymeshlab mesh: PLY with vertex colours (pymeshlab's writer),
+    or, with ``colour["image"]`` (a textured scan), OBJ + MTL + the one texture image beside
+    it through ``core.io.save_mesh`` (wedge UVs kept, the image named after the OBJ)."""
+    if colour is not None and colour.get("image") is not None:
+        from ..core.io import save_mesh
+        from .repair import mesh_of
+
+        save_mesh(mesh_of(ms, colour), path)
+        return
     m = ms.current_mesh()
     with atomic_path(path) as tmp:
-        if path.suffix == ".obj":
-            ms.save_current_mesh(str(tmp), save_vertex_color=m.has_vertex_color(),
-                                 save_wedge_texcoord=m.has_wedge_tex_coord(), save_textures=False)
-            mtl_tmp = tmp.with_name(tmp.name + ".mtl")
-            if mtl_tmp.exists():  # pymeshlab names the MTL after the temp file: fix the reference
-                text = tmp.read_text().replace(mtl_tmp.name, path.name + ".mtl")
-                tmp.write_text(text)
-                (path.parent / (path.name + ".mtl")).write_bytes(mtl_tmp.read_bytes())
-                mtl_tmp.unlink()
-        else:
-            ms.save_current_mesh(str(tmp), save_vertex_color=m.has_vertex_color(), binary=True)
+        ms.save_current_mesh(str(tmp), save_vertex_color=m.has_vertex_color(), save_vertex_quality=False,
+                             save_textures=False, binary=True)
 
 
 def clean_one(scan: str, out: str, params, record_failure: bool = False, scan_id: str | None = None):
@@ -56,15 +58,12 @@ def clean_one(scan: str, out: str, params, record_failure: bool = False, scan_id
     def work(st):
         src, sid = resolve_input(scan)
         st.scan = scan_id or sid
-        ms, info = clean_scan(str(src), params)
+        ms, info, colour = clean_scan(str(src), params)
         textured = info["has_texture"]
         name = "clean.obj" if textured else "clean.ply"
-        save_meshset(ms, out / name)
-        if textured:  # copy the texture images the source references
-            for tex in ms.current_mesh().textures() if hasattr(ms.current_mesh(), "textures") else {}:
-                srcimg = src.parent / tex
-                if srcimg.exists():
-                    shutil.copy(srcimg, out / Path(tex).name)
+        save_meshset(ms, out / name, colour)
+        for w in info["warnings"]:
+            log.warning("%s: %s", st.scan, w)
         st.outputs = {"mesh": name, "thumbnail": "thumbnail.png"}
         info["source"] = str(src)
         st.metrics = info

@@ -157,8 +157,17 @@ def count_defects(V: np.ndarray, F: np.ndarray, min_component_fraction: float = 
 
 
 def clean_scan(path: str, params: CleanParams | None = None):
-    """Clean one scan file. Returns ``(meshset, info)``: the pymeshlab MeshSet holding the
-    cleaned mesh in millimetres (with colours/texture) and a dict with unit, scale and QA."""
+    """Clean one scan file. Returns ``(meshset, info, colour)``: the pymeshlab MeshSet holding the
+    cleaned mesh in millimetres (vertex colours and wedge texture coordinates) and a dict with
+    unit, scale, QA and the colour form (``colour``: texture / vertex / none, ``warnings``:
+    e.g. a texture file that was not found); ``colour["image"]`` is a textured scan's image
+    (one atlas, see ``core.colour.pack_atlas``), None otherwise. ``mesh_of(meshset, colour)``
+    turns the result into the trimesh mesh ``core.io.save_mesh`` writes.
+
+    The scan is read once, by ``core.io.load_mesh`` (every form: OBJ+MTL with map options and
+    several materials, PLY uchar/float colours, glTF textures / COLOR_0), and handed to
+    pymeshlab as arrays: pymeshlab's own readers drop float PLY colours, glTF textures and MTL
+    maps with options (they name the texture ``dummy.png``)."""
     import pymeshlab as ml
 
     from ..core.io import MeshError, load_mesh
@@ -177,11 +186,7 @@ def clean_scan(path: str, params: CleanParams | None = None):
     log.info("%s: %d vertices, %d faces, unit %s (size %.3g -> %.0f mm)", path, len(V0), len(F0), unit, size,
              size * to_mm)
 
-    ms = ml.MeshSet()
-    try:
-        ms.load_new_mesh(str(path))
-    except Exception as exc:  # noqa: BLE001
-        raise MeshError(path, f"pymeshlab cannot read it ({exc})") from None
+    ms, colour = meshset_from(raw)
     if to_mm != 1.0:
         ms.compute_matrix_from_scaling_or_normalization(axisx=to_mm, axisy=to_mm, axisz=to_mm, uniformflag=True,
                                                         freeze=True)
@@ -217,8 +222,129 @@ def clean_scan(path: str, params: CleanParams | None = None):
             "n_vertices": int(len(V)), "n_faces": int(len(F)),
             "qa_before": before, "qa_after": after,
             "has_color": bool(ms.current_mesh().has_vertex_color()),
-            "has_texture": bool(ms.current_mesh().has_wedge_tex_coord())}
-    return ms, info
+            "has_texture": colour["image"] is not None,
+            "colour": "texture" if colour["image"] is not None else
+                      ("vertex" if ms.current_mesh().has_vertex_color() else "none"),
+            "warnings": list(raw.metadata.get("colour_warnings", []))}
+    if colour["image"] is not None:
+        info["texture_size"] = list(colour["image"].shape[1::-1])
+        info["texture_files"] = list(raw.metadata.get("texture_files", []))
+        info["filled_faces_textured"] = _texture_new_faces(ms)
+    return ms, info, colour
+
+
+def meshset_from(raw):
+    """A pymeshlab MeshSet holding ``raw``'s geometry, vertex colours and wedge UVs; a face
+    attribute ``scan3dmm_birth`` (face index + 1; 0 on faces the repair creates) lets the texture
+    of filled holes be chosen afterwards. Returns (meshset, colour dict with the image)."""
+    import pymeshlab as ml
+
+    from ..core import colour as col
+
+    V = np.asarray(raw.vertices, float)
+    F = np.asarray(raw.faces, np.int32)
+    kw = {}
+    kind = col.colour_kind(raw)
+    image = None
+    if kind == "vertex":
+        vc = np.asarray(raw.visual.vertex_colors, float)[:, :3] / 255.0
+        kw["v_color_matrix"] = np.c_[vc, np.ones(len(vc))]
+    elif kind == "texture":
+        uv, fuv = col.wedge_uv(raw)
+        kw["w_tex_coords_matrix"] = uv[fuv].reshape(-1, 2).astype(float)
+        image = col.texture_image(raw)
+    ms = ml.MeshSet()
+    path = raw.metadata.get("source_path")
+    if kind != "texture" and path:
+        # Untextured: pymeshlab's own reader when it sees what load_mesh saw (the same vertices
+        # and the same colour presence; it drops degenerate faces while reading), so such scans
+        # clean exactly as before; otherwise (float PLY colours it drops) the arrays.
+        try:
+            ms.load_new_mesh(str(path))
+            cm = ms.current_mesh()
+            same = (cm.vertex_number() == len(V) and cm.has_vertex_color() == (kind == "vertex")
+                    and not cm.has_wedge_tex_coord())
+        except Exception:  # noqa: BLE001
+            same = False
+        if not same:
+            ms = ml.MeshSet()
+    if ms.mesh_number() == 0:
+        ms.add_mesh(ml.Mesh(V, F, **kw), "scan")
+    cm = ms.current_mesh()
+    cm.add_face_custom_scalar_attribute(np.arange(1, cm.face_number() + 1, dtype=float), "scan3dmm_birth")
+    return ms, {"image": image, "format": raw.metadata.get("texture_format")}
+
+
+def _texture_new_faces(ms) -> int:
+    """Texture coordinates for faces the repair created (hole filling): each corner takes the
+    UV its vertex has on an original face; when those three UVs do not form a triangle of the
+    scan's usual texel density (the corners lie in different charts), the whole face takes one
+    corner's UV (a flat colour: a filled hole has no photographed colour). Returns the number of
+    new faces."""
+    m = ms.current_mesh()
+    if not m.has_wedge_tex_coord():
+        return 0
+    birth = m.face_custom_scalar_attribute_array("scan3dmm_birth")
+    new = birth <= 0
+    if not new.any():
+        return 0
+    V, F = m.vertex_matrix(), m.face_matrix()
+    W = m.wedge_tex_coord_matrix().reshape(-1, 3, 2).copy()
+    old = np.where(~new)[0]
+    vuv = np.full((len(V), 2), np.nan)
+    vuv[F[old].ravel()] = W[old].reshape(-1, 2)
+    # usual texel density: UV edge length per mm on the original faces
+    e3 = np.linalg.norm(V[F[old][:, 1]] - V[F[old][:, 0]], axis=1)
+    e2 = np.linalg.norm(W[old][:, 1] - W[old][:, 0], axis=1)
+    ok = e3 > 0
+    density = float(np.median(e2[ok] / e3[ok])) if ok.any() else 0.0
+    for f in np.where(new)[0]:
+        c = vuv[F[f]]
+        if not np.isfinite(c).all():
+            c = np.where(np.isfinite(c), c, np.nanmean(c, axis=0) if np.isfinite(c).any() else 0.5)
+        d3 = np.linalg.norm(V[F[f]] - V[F[f][[1, 2, 0]]], axis=1)
+        d2 = np.linalg.norm(c - c[[1, 2, 0]], axis=1)
+        if density > 0 and (d2 > 3.0 * density * d3 + 1e-6).any():
+            c = np.repeat(c[:1], 3, axis=0)
+        W[f] = c
+    new_mesh = _mesh_with_wedges(m, W.reshape(-1, 2))
+    ms.delete_current_mesh()
+    ms.add_mesh(new_mesh, "scan")
+    return int(new.sum())
+
+
+def _mesh_with_wedges(m, wedges):
+    import pymeshlab as ml
+
+    kw = {"w_tex_coords_matrix": wedges}
+    if m.has_vertex_color():
+        kw["v_color_matrix"] = m.vertex_color_matrix()
+    return ml.Mesh(m.vertex_matrix(), m.face_matrix(), **kw)
+
+
+def mesh_of(ms, colour: dict | None = None):
+    """The cleaned MeshSet as a trimesh mesh with its colour (texture: one image + wedge UVs in
+    ``metadata``, as ``core.io.load_mesh`` gives; vertex colours), ready for ``save_mesh``."""
+    import trimesh
+    from PIL import Image
+
+    m = ms.current_mesh()
+    V, F = m.vertex_matrix(), m.face_matrix().astype(np.int64)
+    colour = colour or {"image": None}
+    if colour.get("image") is not None and m.has_wedge_tex_coord():
+        W = m.wedge_tex_coord_matrix()
+        uv, inv = np.unique(np.round(W, 9), axis=0, return_inverse=True)
+        fuv = inv.reshape(-1, 3)
+        per_vertex = np.zeros((len(V), 2))
+        per_vertex[F.ravel()] = uv[fuv.ravel()]
+        tm = trimesh.Trimesh(V, F, process=False, visual=trimesh.visual.TextureVisuals(
+            uv=per_vertex, image=Image.fromarray(colour["image"])))
+        tm.metadata.update({"uv": uv, "faces_uv": fuv, "texture_format": colour.get("format") or "PNG"})
+        return tm
+    kw = {}
+    if m.has_vertex_color():
+        kw["vertex_colors"] = np.round(np.clip(m.vertex_color_matrix(), 0, 1) * 255).astype(np.uint8)
+    return trimesh.Trimesh(V, F, process=False, **kw)
 
 
 def _face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:

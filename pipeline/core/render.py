@@ -80,8 +80,9 @@ class RenderResult:
 class MeshRenderer:
     """Render one mesh from many cameras with a single offscreen context.
 
-    Colour comes from the mesh's texture or vertex colours when it has them
-    (``use_color=True``), otherwise a grey material; a head light follows the camera so
+    Colour comes from the mesh's texture (rendered as a texture: per-pixel lookups, seams right
+    through ``core.colour``'s wedge UVs) or vertex colours when it has them (``use_color=True``),
+    otherwise a grey material; a head light follows the camera so
     shading is Lambert-like from every view.
 
     ``msaa``: multisample anti-aliasing samples (pyrender's fixed 4 by default). ``0`` turns it
@@ -153,22 +154,34 @@ def _multisample(samples: int):
 
 
 def has_color(mesh) -> bool:
-    """True when the mesh carries a texture image or vertex colours pyrender can show."""
-    vis = getattr(mesh, "visual", None)
-    if vis is None:
-        return False
-    if vis.kind == "vertex":
-        return True
-    mat = getattr(vis, "material", None)
-    return vis.kind == "texture" and (getattr(mat, "image", None) is not None
-                                      or getattr(mat, "baseColorTexture", None) is not None)
+    """True when the mesh carries a texture image (with UVs) or vertex colours pyrender can show."""
+    from .colour import colour_kind
+
+    return colour_kind(mesh) is not None
 
 
 def _pyrender_mesh(mesh, use_color: bool, smooth: bool):
     import pyrender
     import trimesh
 
-    if use_color and has_color(mesh):
+    from .colour import colour_kind, split_for_rendering
+
+    kind = colour_kind(mesh) if use_color else None
+    if kind == "texture":
+        # The texture itself (pyrender samples it per pixel): one vertex per (vertex, UV) pair
+        # so seams are right; opaque, unlit-white base so the image is the albedo.
+        tm = split_for_rendering(mesh)
+        tex = pyrender.Texture(source=np.asarray(tm.visual.material.image.convert("RGB")), source_channels="RGB")
+        mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], baseColorTexture=tex,
+                                                 metallicFactor=0.0, roughnessFactor=1.0, alphaMode="OPAQUE")
+        prim = pyrender.Primitive(positions=np.asarray(tm.vertices, np.float32),
+                                  normals=np.asarray(tm.vertex_normals, np.float32) if smooth else None,
+                                  texcoord_0=np.asarray(tm.visual.uv, np.float32),
+                                  indices=np.asarray(tm.faces, np.uint32), material=mat, mode=4)
+        if not smooth:
+            return pyrender.Mesh.from_trimesh(tm, smooth=False)
+        return pyrender.Mesh(primitives=[prim])
+    if kind == "vertex":
         # No material argument: from_trimesh drops vertex colours silently when given one.
         return pyrender.Mesh.from_trimesh(mesh, smooth=smooth)
     plain = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)

@@ -117,10 +117,13 @@ def landmarks_one(scan: str, out: str, record_failure: bool = False, scan_id: st
             write_bytes(out / f"ear_{name}.png", encode_png(img, fast=True))
             st.outputs[f"ear_{name}"] = f"ear_{name}.png"
         finite = np.asarray([s for s in res.view_scores if np.isfinite(s)])
+        from ..core.colour import colour_record  # which modality the views were rendered in
+
         st.metrics = {"best_score": float(np.max(finite)), "views_with_face": int(len(finite)),
                       "best_view": res.best_view, "roll_deg": res.roll_deg, "scale": sim.scale,
                       "inner51_rms_mm": sim.rms, "timings": res.timings,
-                      "ear_confidence": None if res.ear_confidence is None else float(np.mean(res.ear_confidence))}
+                      "ear_confidence": None if res.ear_confidence is None else float(np.mean(res.ear_confidence)),
+                      **colour_record(mesh, params.get("use_color", True))}
         log.info("%s: landmarks done, best view %d (score %.2f), inner-51 rms %.2f mm", sid, res.best_view,
                  st.metrics["best_score"], sim.rms)
 

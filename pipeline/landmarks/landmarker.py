@@ -158,18 +158,11 @@ def cluster_decimate(mesh, voxel: float):
 
 
 def vertex_colors_of(mesh) -> np.ndarray | None:
-    """Per-vertex RGB of a scan from vertex colours or its texture (None when it has neither)."""
-    vis = mesh.visual
-    if vis is None:
-        return None
-    if vis.kind == "vertex":
-        return np.asarray(vis.vertex_colors)[:, :3]
-    if vis.kind == "texture" and getattr(vis, "uv", None) is not None:
-        try:
-            return np.asarray(vis.to_color().vertex_colors)[:, :3]
-        except Exception:  # noqa: BLE001 - a texture trimesh cannot sample: render grey
-            return None
-    return None
+    """Per-vertex RGB of a scan from vertex colours or its texture (None when it has neither):
+    ``core.colour.vertex_colours`` (wedge UVs, so seams and several materials are right)."""
+    from ..core.colour import vertex_colours
+
+    return vertex_colours(mesh)
 
 
 def view_spread(views: np.ndarray, centre: np.ndarray, axis: int) -> np.ndarray:

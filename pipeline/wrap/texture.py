@@ -2,8 +2,9 @@
 
 For every texel the base UV triangle covering it gives barycentric coordinates; the same
 barycentrics on the wrapped head give a 3D point, whose closest point on the scan (open3d BVH)
-gives the colour: the scan's own texture (interpolated scan UVs, bilinear lookup) or its vertex
-colours (barycentric). Texels whose match is far (a scan hole) or on a hole border are filled
+gives the colour: the scan's own texture (interpolated per-wedge scan UVs, bilinear lookup: a UV
+seam or several packed materials are read right, see ``core.colour``) or its vertex colours
+(barycentric). Texels whose match is far (a scan hole) or on a hole border are filled
 from their neighbours (OpenCV Telea inpainting) and the charts are padded so mip-mapping does not
 bleed background across seams. Rasterisation uses ``cv2.fillConvexPoly`` per UV triangle.
 """
@@ -43,31 +44,17 @@ def rasterize_uv(uv: np.ndarray, faces_uv: np.ndarray, size: int):
 
 def has_colour(mesh) -> bool:
     """True when the scan carries colour to bake: a UV texture image or per-vertex colours."""
-    vis = mesh.visual
-    if vis.kind == "texture":
-        return getattr(vis, "uv", None) is not None and getattr(vis.material, "image", None) is not None
-    return vis.kind == "vertex"
+    from ..core.colour import colour_kind
+
+    return colour_kind(mesh) is not None
 
 
 def _scan_colors(mesh, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
-    """RGB (float 0..255) on the scan at triangle ``tri`` with barycentrics ``bary``."""
-    import cv2
+    """RGB (float 0..255) on the scan at triangle ``tri`` with barycentrics ``bary``: the texture
+    through the scan's wedge UVs (bilinear) or its vertex colours (``core.colour.sample``)."""
+    from ..core.colour import sample
 
-    faces = np.asarray(mesh.faces)
-    vis = mesh.visual
-    if vis.kind == "texture" and getattr(vis, "uv", None) is not None and getattr(vis.material, "image", None) is not None:
-        img = np.asarray(vis.material.image.convert("RGB"))
-        uv = np.asarray(vis.uv, float)
-        t = np.einsum("ij,ijk->ik", bary, uv[faces[tri]])
-        h, w = img.shape[:2]
-        mx = (t[:, 0] % 1.0 * w - 0.5).astype(np.float32)
-        my = ((1.0 - t[:, 1] % 1.0) * h - 0.5).astype(np.float32)
-        col = cv2.remap(img, mx[None, :], my[None, :], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]
-        return col.astype(float)
-    if vis.kind == "vertex":
-        vc = np.asarray(vis.vertex_colors, float)[:, :3]
-        return np.einsum("ij,ijk->ik", bary, vc[faces[tri]])
-    raise ValueError("scan has neither a texture nor vertex colours to bake")
+    return sample(mesh, tri, bary)
 
 
 def bake_texture(wrapped_vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, faces_uv: np.ndarray,
