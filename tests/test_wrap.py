@@ -133,11 +133,77 @@ def test_large_hole_does_not_pull_the_surface_in(base):
             assert np.linalg.norm(d, axis=1)[inside].mean() < 2.0
 
 
+def test_prior_old_call_gives_the_landed_result(base):
+    """The landmark model fit and the ear fit call ``fit_shape_prior`` with its defaults (identity +
+    jawOpen, unbounded): the expression options must not change that result. Reference values
+    from the landed implementation (commit 004d6b6) on the same inputs."""
+    from pipeline.wrap.correspondence import ScanSurface
+    from pipeline.wrap.prior import fit_shape_prior
+
+    V = base.shape(np.random.default_rng(21).normal(size=base.identity.shape[0]) * 0.8, {"jawOpen": 0.15})
+    v, f = trimesh.remesh.subdivide(V, base.faces)
+    L = V[base.landmarks68] + np.random.default_rng(22).normal(scale=1.0, size=(68, 3))
+    fitted, coef = fit_shape_prior(base, ScanSurface(v, f), L, iterations=4)
+    np.testing.assert_allclose(fitted[base.landmarks68[[8, 30, 48]]], [
+        [0.3265778358, -76.2751383709, 105.3418059598], [-0.2161012581, 6.4801767183, 130.1387791267],
+        [-25.1609775624, -36.7233657548, 105.9466723821]], atol=1e-6)
+    assert abs(fitted.sum() - 687226.4558327352) < 1e-4 * len(fitted)  # 1e-6 mm per coordinate on average
+    assert abs(coef["jawOpen"] - 0.14937876000455969) < 1e-6 and abs(coef["scale"] - 1.000595059026365) < 1e-9
+    assert set(base.expression_names) & set(coef) == {"jawOpen"}
+
+
+SMILE = {"mouthSmile_L": 0.9, "mouthSmile_R": 0.7, "cheekSquint_L": 0.4, "jawOpen": 0.15}
+
+
+def test_smiling_head_wraps_and_its_expression_is_recovered_and_removed(base):
+    """A smile is outside the identity span: the wrap fits ICT's 53 expressions with the identity
+    (weights in [0, 1]), recovers the weights, and the stabilizer removes them to give the
+    neutral head of the same identity."""
+    w = np.random.default_rng(5).normal(size=base.identity.shape[0]) * 0.8
+    GV = base.shape(w, SMILE)
+    scan = _scan(base, GV)
+    res = Wrapper().wrap(scan.vertices, scan.faces, _landmarks(base, GV))
+    fm = base.face_mask
+    e = np.linalg.norm(res.vertices - GV, axis=1)[fm]
+    assert e.mean() < 0.3 and np.percentile(e, 95) < 0.8, (e.mean(), np.percentile(e, 95))  # measured 0.0x / 0.1x
+    for name, truth in SMILE.items():
+        assert abs(res.prior[name] - truth) < 0.1, (name, res.prior[name], truth)
+    others = [abs(v) for k, v in res.prior.items() if k in base.expression_names and k not in SMILE]
+    assert max(others) < 0.15 and sum(others) < 0.5, sorted(others)[-3:]
+    assert res.metrics["expressions"]["mouthSmile_L"] > 0.8
+    # The landed prior (identity + jawOpen only) bends the identity to imitate the smile.
+    old = Wrapper(prior_expressions=["jawOpen"], prior_expression_bounds=None).wrap(
+        scan.vertices, scan.faces, _landmarks(base, GV))
+    assert np.linalg.norm(old.vertices - GV, axis=1)[fm].mean() > 3 * e.mean()
+    # Stabilized with the wrap's weights: the neutral head, mouth closed.
+    st = MouthStabilizer()
+    c = res.prior
+    sres = st.transform(res.vertices, {k: c[k] for k in base.expression_names}, c["scale"], [c["rx"], c["ry"], c["rz"]])
+    neutral = base.shape(w)
+    en = np.linalg.norm(sres.vertices - neutral, axis=1)
+    assert en[st.free].mean() < 0.5 and en[fm].mean() < 0.3, (en[st.free].mean(), en[fm].mean())
+    assert en[st.free].mean() < 0.2 * np.linalg.norm(res.vertices - neutral, axis=1)[st.free].mean()
+    assert sres.expression_source == "wrap" and sres.opening_after_mm < 1.0
+
+
+def test_stabilizer_neutralises_a_smile_it_fits_itself(base):
+    """Without the wrap's weights the stabilizer fits them (bounded least squares on the wrapped
+    vertices): an ICT head with a smile and an open jaw comes back as its neutral head."""
+    w = np.random.default_rng(9).normal(size=base.identity.shape[0])
+    st = MouthStabilizer()
+    res = st.transform(base.shape(w, SMILE))
+    assert res.expression_source == "fit" and res.was_open
+    for name, truth in SMILE.items():
+        assert abs(res.expressions.get(name, 0.0) - truth) < 0.02, (name, res.expressions)
+    assert np.linalg.norm(res.vertices - base.shape(w), axis=1).max() < 0.1
+
+
 def test_open_mouth_closes(base):
+    """The jaw-closing method alone (``neutralize=False``, the stabilizer before issue 12)."""
     w = np.random.default_rng(7).normal(size=base.identity.shape[0])
     V_open = base.shape(w, {"jawOpen": 0.25})
     V_closed = base.shape(w)
-    st = MouthStabilizer()
+    st = MouthStabilizer(neutralize=False)
     res = st.transform(V_open)
     assert res.was_open and res.opening_before_mm > 5.0
     assert res.opening_after_mm < 1.0
@@ -159,9 +225,10 @@ def test_closed_mouth_is_unchanged(base):
 
 def test_parted_lips_without_jaw_motion_are_left_alone(base):
     """Lips parted by a lower lip shape alone (contour gap above the threshold, no jaw opening):
-    the model fit finds no jawOpen, so the head passes through unchanged."""
+    the model fit finds no jawOpen, so the jaw-closing method passes the head through unchanged.
+    (The default also neutralises expressions: it may take such a lip pose for one.)"""
     V = _identity(base, 11)
-    st = MouthStabilizer()
+    st = MouthStabilizer(neutralize=False)
     d = np.min(np.linalg.norm(V[:, None] - V[st.contours.lower][None], axis=2), axis=1)
     W = V.copy()
     W[:, 1] -= 3.5 * np.exp(-d ** 2 / (2 * 4.0 ** 2))
@@ -242,6 +309,12 @@ def test_cli_wrap_texture_stabilize(base, tmp_path):
     # Closed to within the lip gap this identity has with its jaw closed (measured against the base's).
     closed_gap = mouth_opening(base.shape(w), MouthStabilizer().contours)
     assert sst["ok"] and sst["metrics"]["was_open"] and sst["metrics"]["jaw_open_fit"] > 0.1
+    # The expression the wrap found (wrap.npz) is what the stabilizer removed.
+    assert sst["metrics"]["expression_source"] == "wrap", sst["metrics"]
+    assert abs(sst["metrics"]["expressions_removed"]["jawOpen"] - 0.2) < 0.05
+    assert abs(st["metrics"]["expressions"]["jawOpen"] - 0.2) < 0.05
+    stabilized = np.asarray(load_mesh(tmp_path / "stab" / "stabilized.obj").vertices)
+    assert np.linalg.norm(stabilized - base.shape(w), axis=1)[base.face_mask].mean() < 0.5
     assert sst["metrics"]["opening_after_mm"] < closed_gap + 0.5, (sst["metrics"], closed_gap)
     assert main(["wrap-report", str(wdir), str(tmp_path / "tex"), str(tmp_path / "stab"),
                  "--out", str(tmp_path / "wrap.html"), "-q"]) == 0

@@ -6,7 +6,9 @@ topology and UVs), ``textured.mtl``, ``texture.png``, ``preview.png``. WRAP is a
 a coloured mesh in the base frame, mm).
 
 ``scan3dmm stabilize WRAP --out DIR``: ``DIR/stabilized.obj`` (base topology, base frame, mm):
-the open mouth closed, a closed mouth unchanged.
+the expression the wrap found removed (its 53 blendshape weights, ``wrap.npz``) and a mouth still
+open closed: the neutral face with the mouth closed (``--params '{"neutralize": false}'``: only
+an open jaw closed, a closed mouth unchanged).
 
 ``scan3dmm wrap-report STATUS... --out report.html [--ground-truth DIR]``: per scan a heat
 map of the scan-to-wrap distance, the mouth before/after, the texture preview; with the demo
@@ -90,12 +92,24 @@ def cmd_stabilize(args) -> int:
         stab = MouthStabilizer(**params)
         if len(mesh.vertices) != stab.base.n_vertices:
             raise ValueError(f"{wdir / wst.outputs['mesh']}: {len(mesh.vertices)} vertices, not the base topology")
-        res = stab.transform(np.asarray(mesh.vertices, float))
+        # The expression the wrap's prior found (weights and similarity, wrap.npz) is removed;
+        # a wrap record without them (older runs) has the weights fitted by the stabilizer.
+        expressions, scale, rotvec = None, 1.0, None
+        arrays = wdir / wst.outputs.get("arrays", "wrap.npz")
+        if arrays.is_file():
+            z = np.load(arrays)
+            prior = dict(zip((str(n) for n in z["prior_names"]), (float(v) for v in z["prior_values"])))
+            if "rx" in prior:
+                expressions = {n: w for n, w in prior.items() if n in stab.base.expression_names}
+                scale, rotvec = prior["scale"], [prior["rx"], prior["ry"], prior["rz"]]
+        res = stab.transform(np.asarray(mesh.vertices, float), expressions, scale, rotvec)
         save_mesh(trimesh.Trimesh(res.vertices, stab.base.faces, process=False), out / "stabilized.obj")
         st.outputs["mesh"] = "stabilized.obj"
         st.metrics.update({"was_open": res.was_open, "opening_before_mm": res.opening_before_mm,
                            "opening_after_mm": res.opening_after_mm,
                            "jaw_open_fit": res.jaw_open, "model_opening_mm": res.model_opening_mm,
+                           "expressions_removed": {k: round(v, 4) for k, v in res.expressions.items()},
+                           "expression_source": res.expression_source, "neutralized_mm": res.neutralized_mm,
                            "max_change_mm": float(np.linalg.norm(res.vertices - mesh.vertices, axis=1).max()),
                            "wrap": str(wdir.resolve())})
 

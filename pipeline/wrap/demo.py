@@ -1,6 +1,8 @@
-"""Ground-truth landmark records for demo scans (benchmarks and tests only: pipeline stages
-never read ground truth). Builds what the landmarks stage would deliver from the demo
-generator's ``scan_from_base``: the scan aligned to the base frame and ``landmarks.json``."""
+"""Ground-truth landmark records for demo and evaluation scans (benchmarks and tests only:
+pipeline stages never read ground truth). Builds what the landmarks stage would deliver from the
+ground truth's ``scan_from_base``: the scan aligned to the base frame and ``landmarks.json``
+(ICT heads: their landmark and ear vertices; other sources, ``pipeline.data.sources``: their
+``landmarks68``, undefined points with confidence 0, no ears)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -31,14 +33,19 @@ def ground_truth_landmarks(clean_status: str | Path, ground_truth: str | Path, o
                               visual=mesh.visual)
     out = Path(out)
     save_mesh(aligned, out / "aligned.ply")
-    V = apply(raw_to_base, gt["vertices"])
-    ears = V[base.ear_landmarks.reshape(-1)]
     sR = clean_to_base[:3, :3]
     scale = float(np.cbrt(np.linalg.det(sR)))
+    if "vertices" in gt.files:  # an ICT head: landmarks and ears are its vertices
+        V = apply(raw_to_base, gt["vertices"])
+        L68, ears = V[base.landmarks68], V[base.ear_landmarks.reshape(-1)]
+    else:  # another source (``pipeline.data.sources``): its landmarks, NaN where undefined, no ears
+        L68, ears = apply(raw_to_base, gt["landmarks68"]), None
+    known = np.isfinite(L68).all(axis=1)
     rec = {
-        "ibug68": {"scan": gt["landmarks68"], "base": V[base.landmarks68], "confidence": np.ones(68)},
-        "ears": {"names": base.ear_landmark_labels(), "scan": gt["ear_landmarks"], "base": ears,
-                 "confidence": np.ones(len(ears))},
+        "ibug68": {"scan": np.where(known[:, None], gt["landmarks68"], 0.0), "base": np.where(known[:, None], L68, 0.0),
+                   "confidence": known.astype(float)},
+        "ears": None if ears is None else {"names": base.ear_landmark_labels(), "scan": gt["ear_landmarks"],
+                                           "base": ears, "confidence": np.ones(len(ears))},
         "similarity": {"scale": scale, "rotation": sR / scale, "translation": clean_to_base[:3, 3],
                        "matrix": clean_to_base},
         "raw_to_base": raw_to_base, "raw_to_clean": raw_to_clean, "source": "ground truth",

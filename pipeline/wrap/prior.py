@@ -2,12 +2,24 @@
 expression and a similarity pose to the scan before non-rigid ICP (thesis section 4.4; the
 classic 3DMM fitting step, Blanz & Vetter 1999).
 
-Model: V(w, s, R, t) = s R (V0 + B w) + t, with B the identity modes (N(0,1) weights) and the
-expression shapes. MAP estimate under w ~ N(0, I), alternating with closest-point matching;
-each round is one Gauss-Newton step linearised in (w, log s, rotation vector, t):
+Model: V(w, e, s, R, t) = s R (V0 + B w + E e) + t, with B the identity modes (N(0,1) weights)
+and E the expression shapes (ICT's ARKit-style blendshapes, weight 1 = the full expression).
+MAP estimate under w ~ N(0, I), alternating with closest-point matching; each round is one
+Gauss-Newton step linearised in (w, e, log s, rotation vector, t):
 
     min  sum_i rho( n_i . (V_i - u_i) )  +  lambda_L(k) sum_l c_l ||V_l - p_l||^2  +  ||w||^2
-         + (log s / sigma_s)^2 + (|omega| / sigma_R)^2
+         + lambda_e ||e||^2 + lambda_1 sum_k e_k + (log s / sigma_s)^2 + (|omega| / sigma_R)^2
+                                                                             [s.t. 0 <= e <= 1]
+
+* Expressions (the wrap fits all 53; the landmark model fit and the ear fit keep the default,
+  jawOpen alone, unbounded): a smile or a grimace is not in the identity span, and without its
+  blendshapes the identity modes bend the whole face to imitate it (1.2-1.7 mm mean error on
+  smiling ICT heads vs 0.15-0.24 mm with them). Their weights are box-constrained to [0, 1] as
+  ARKit weights are (``expression_bounds``): unbounded, opposite pairs (eyeLookIn/eyeLookOut,
+  mouthLeft/mouthRight) take large cancelling weights that imitate identity, and a negative
+  smile is no expression a face can make. Each Gauss-Newton step is then a bounded QP solved
+  exactly (``_bounded_step``) rather than clamped, so the other weights re-balance against a
+  weight held at its bound.
 
 * Dense rows are point-to-plane (n_i the scan normal at the closest point u_i) with the
   rejections of ``correspondence`` (scan boundary, normals > 90 degrees apart, too far) and a
@@ -57,15 +69,38 @@ def fit_shape_prior(base, surface: ScanSurface, landmarks: np.ndarray | None, n_
                     landmark_iterations: int = 4, sigma_mm: float = 1.0, robust_mm: float = 2.0,
                     iterations: int = 10, max_distance_mm: float = 10.0, landmark_confidence=None,
                     landmark_index=None, fit_pose: bool = True, pose_sigma_scale: float = 0.1,
-                    pose_sigma_deg: float = 10.0):
+                    pose_sigma_deg: float = 10.0, expression_bounds=None, expression_prior: float = 0.1,
+                    expression_l1: float = 0.0):
     """Return (vertices, coefficients dict) of the model fitted to ``surface`` (base frame, mm).
 
     ``coefficients`` holds the mode weights by name plus ``scale``, ``rotation_deg`` (angle of
-    the fitted rotation) and ``tx, ty, tz``."""
+    the fitted rotation), ``rx, ry, rz`` (its rotation vector, radians) and ``tx, ty, tz``: the
+    fit is V = scale R(r) (V0 + B w) + t.
+
+    ``expressions``: names of ``base.expression`` shapes fitted with the identity, or ``"all"``
+    (ICT's 53 ARKit-style blendshapes). ``expression_prior`` is the weight lambda_e of the
+    penalty lambda_e ||e||^2 on their weights (default 0.1, a weak pull to neutral).
+    ``expression_bounds`` ``(lo, hi)`` box-constrains them (ARKit weights live in [0, 1]; a
+    negative smile is not a face): each Gauss-Newton step then solves the bounded quadratic
+    program
+
+        min_d  1/2 d^T H d - g^T d    s.t.  lo - e <= d_e <= hi - e
+
+    as the bounded least-squares problem min ||L^T d - L^{-1} g||^2 (H = L L^T, Cholesky) with
+    scipy's ``lsq_linear`` (BVLS, Stark & Parker 1995). None (the default) keeps the unbounded
+    solve of H d = g, bit for bit the fit before these options existed. ``expression_l1`` (with
+    bounds from 0 only) adds lambda_1 sum_k e_k, a lasso on the non-negative weights: a
+    blendshape enters only when it explains more than lambda_1 of the (weighted, mm^2) residual
+    gradient, so small out-of-span differences are not imitated by many spurious weights."""
     V0 = base.vertices.astype(float)
     n = len(V0)
     F = base.faces.astype(np.int64)
     k_id = min(n_modes, base.identity.shape[0])
+    if isinstance(expressions, str):
+        if expressions != "all":
+            raise ValueError(f"expressions must be a list of names or 'all', got {expressions!r}")
+        expressions = base.expression_names
+    expressions = tuple(expressions)
     cols = [base.identity[k].astype(float) for k in range(k_id)]
     names = [f"identity{k:02d}" for k in range(k_id)]
     for e in expressions:
@@ -73,7 +108,7 @@ def fit_shape_prior(base, surface: ScanSurface, landmarks: np.ndarray | None, n_
         names.append(e)
     B3 = np.stack(cols, axis=2) if cols else np.zeros((n, 3, 0))  # (n, 3, K) model frame
     K = B3.shape[2]
-    prior = np.r_[np.ones(k_id), np.full(len(expressions), 0.1)]  # weak pull of expressions to 0
+    prior = np.r_[np.ones(k_id), np.full(len(expressions), float(expression_prior))]
     P = K + 7  # + log-scale, rotation vector, translation
     lm_idx = np.asarray(base.landmarks68 if landmark_index is None else landmark_index, np.int64)
     conf = np.ones(len(lm_idx)) if landmark_confidence is None else np.asarray(landmark_confidence, float)
@@ -124,7 +159,11 @@ def fit_shape_prior(base, surface: ScanSurface, landmarks: np.ndarray | None, n_
             wl = lw * np.repeat(conf, 3) / sigma_mm ** 2
             H += JL.T @ (wl[:, None] * JL)
             g += JL.T @ (wl * (np.asarray(landmarks, float) - L).reshape(-1))
-        step = np.linalg.solve(H, g)
+        if expression_bounds is None or not expressions:
+            step = np.linalg.solve(H, g)
+        else:
+            g[k_id:K] -= expression_l1
+            step = _bounded_step(H, g, x[k_id:], k_id, expression_bounds)
         x = x + step[:K]
         M = V0 + B3 @ x
         if fit_pose:
@@ -134,13 +173,35 @@ def fit_shape_prior(base, surface: ScanSurface, landmarks: np.ndarray | None, n_
             omega_total = omega_total + step[K + 1:K + 4]
         t = t + step[K + 4:]
         V = s * (M @ R.T) + t
-        ex = {e: round(float(x[k_id + j]), 3) for j, e in enumerate(expressions)}
+        ex = {e: round(float(x[k_id + j]), 3) for j, e in enumerate(expressions) if abs(x[k_id + j]) > 0.05}
         log.info("wrap prior: iter %d, landmark weight %.3g, %.1f%% matched, median %.3f mm, scale %.4f, %s", it, lw,
                  100 * valid.mean(), float(np.median(d[valid])) if valid.any() else float("nan"), s, ex)
     angle = float(np.rad2deg(np.linalg.norm(rotation_from_vector_inv(R))))
     coef = dict(zip(names, x.tolist()))
-    coef.update({"scale": s, "rotation_deg": angle, "tx": float(t[0]), "ty": float(t[1]), "tz": float(t[2])})
+    rv = rotation_from_vector_inv(R)
+    coef.update({"scale": s, "rotation_deg": angle, "tx": float(t[0]), "ty": float(t[1]), "tz": float(t[2]),
+                 "rx": float(rv[0]), "ry": float(rv[1]), "rz": float(rv[2])})  # rotation vector, radians
     return V, coef
+
+
+def _bounded_step(H: np.ndarray, g: np.ndarray, e: np.ndarray, k_id: int, bounds) -> np.ndarray:
+    """Gauss-Newton step d minimising 1/2 d^T H d - g^T d with the expression weights e + d_e
+    kept in ``bounds`` (the other parameters free): lsq_linear on the Cholesky factor of H."""
+    from scipy.linalg import cho_factor, solve_triangular
+    from scipy.optimize import lsq_linear
+
+    lo_e, hi_e = (float(b) for b in bounds)
+    P = len(g)
+    L, _ = cho_factor(H, lower=True)
+    L = np.tril(L)
+    rhs = solve_triangular(L, g, lower=True)
+    lo, hi = np.full(P, -np.inf), np.full(P, np.inf)
+    ne = len(e)
+    lo[k_id:k_id + ne] = lo_e - e
+    hi[k_id:k_id + ne] = hi_e - e
+    # Weights already outside the box (a caller's start) may only move back towards it.
+    lo, hi = np.minimum(lo, 0.0), np.maximum(hi, 0.0)
+    return lsq_linear(L.T, rhs, bounds=(lo, hi), method="bvls", tol=1e-12).x
 
 
 def rotation_from_vector_inv(R: np.ndarray) -> np.ndarray:

@@ -28,6 +28,21 @@ surface editing (Sorkine et al. 2004; thesis section 4.5.3, Fig. 4.19-4.20).
   rounds (the rotation-aware variant of Sorkine 2004; session-1 method, kept for comparison).
 The matrix depends only on the mesh and the zones: one factorization, 3 right-hand sides per
 round (scipy SuperLU). Laplacian and Procrustes are written here (igl gives the cotangent matrix).
+
+Neutralisation (``neutralize=True``, the default; issue 12): "stabilized" means the neutral face
+with the mouth closed, not only the jaw closed. The wrap's shape prior fits ICT's 53 expression
+shapes E_k with weights e_k in [0, 1] and a similarity (s, R) (``prior.fit_shape_prior``; the
+weights are in the wrap record, ``wrap.npz``). The expression is removed in the base frame as
+
+    V_neutral = V - s R sum_k e_k E_k
+
+which keeps the wrapped head's own detail (the NICP residual, identity outside the ICT span) and
+takes away exactly the displacement the fitted blendshapes explain; jawOpen is one of them, so
+an open mouth closes with it. When no weights are given they are fitted here to the wrapped
+vertices directly (same topology, no correspondence search): a MAP fit of the identity modes
+(N(0,1)), the 53 weights bounded to [0, 1] (scipy ``lsq_linear``), translation and a linearised
+similarity over the face region. If the lips of the neutralised head are still apart (an
+expression the blendshapes explain only in part), the Laplacian closing above runs on it.
 """
 from __future__ import annotations
 
@@ -96,6 +111,9 @@ class StabilizeResult:
     free: np.ndarray = field(default=None)
     jaw_open: float = 0.0             # model-fitted jawOpen weight
     model_opening_mm: float = 0.0     # lip opening that weight implies (mm)
+    expressions: dict = field(default_factory=dict)  # expression weights removed (neutralize)
+    expression_source: str = ""       # "wrap" (the wrap's prior fit) or "fit" (fitted here)
+    neutralized_mm: float = 0.0       # largest vertex displacement the neutralisation removed
 
 
 def _procrustes_rotations(V0, V1, edges, w, n):
@@ -120,7 +138,8 @@ class MouthStabilizer:
     def __init__(self, open_threshold_mm: float = 2.0, free_fraction: float = 0.05, contour_weight: float = 10.0,
                  rotation_rounds: int = 3, handle_fraction: float = 0.2, handle_weight: float = 10.0,
                  guidance: str = "jaw_field", jaw_estimate: str = "model", fit_sigma_mm: float = 1.0,
-                 contour_target: str = "neutral"):
+                 contour_target: str = "neutral", neutralize: bool = True, expression_prior: float = 0.01,
+                 expression_l1: float = 0.0, min_weight: float = 0.02):
         if contour_target not in ("neutral", "closed_guess"):
             raise ValueError(f"contour_target must be 'neutral' or 'closed_guess', got {contour_target!r}")
         self.contour_target = contour_target
@@ -148,6 +167,71 @@ class MouthStabilizer:
         self.handle = m > self.handle_fraction * m.max()
         self.free[self.contours.lower] = True
         self._jaw_fit = None
+        self.neutralize = bool(neutralize)
+        self.expression_prior = float(expression_prior)
+        self.expression_l1 = float(expression_l1)
+        self.min_weight = float(min_weight)
+        self._expr_fit = None
+
+    def _expression_model(self):
+        """Normal matrix of the face-region fit of identity modes, all expression shapes (bounded
+        later), translation and linearised similarity to wrapped vertices (base topology)."""
+        if self._expr_fit is None:
+            b = self.base
+            V0 = b.vertices.astype(float)
+            face = b.face_mask
+            X = V0[face] - V0[face].mean(axis=0)
+            k, ne = b.identity.shape[0], b.expression.shape[0]
+            E = np.eye(3)
+            A = np.concatenate([b.identity[:, face].reshape(k, -1).T.astype(float),
+                                b.expression[:, face].reshape(ne, -1).T.astype(float),
+                                np.tile(E, (int(face.sum()), 1)),
+                                np.stack([np.cross(E[a], X).reshape(-1) for a in range(3)], axis=1),
+                                X.reshape(-1, 1)], axis=1) / self.fit_sigma_mm
+            prior = np.zeros(A.shape[1])
+            prior[:k] = 1.0
+            prior[k:k + ne] = self.expression_prior
+            self._expr_fit = (A, A.T @ A + np.diag(prior), k, ne, face)
+        return self._expr_fit
+
+    def fit_expressions(self, vertices: np.ndarray) -> dict:
+        """Expression weights (bounded to [0, 1]) best explaining ``vertices`` with the identity
+        modes and a similarity (MAP, bounded least squares; see the module docstring)."""
+        from scipy.linalg import cho_factor, solve_triangular
+        from scipy.optimize import lsq_linear
+
+        A, H, k, ne, face = self._expression_model()
+        r = (np.asarray(vertices, float)[face] - self.base.vertices[face]).reshape(-1) / self.fit_sigma_mm
+        L = np.tril(cho_factor(H, lower=True)[0])
+        lo, hi = np.full(len(H), -np.inf), np.full(len(H), np.inf)
+        lo[k:k + ne], hi[k:k + ne] = 0.0, 1.0
+        g = A.T @ r
+        g[k:k + ne] -= self.expression_l1  # lasso on the non-negative weights (as prior.fit_shape_prior)
+        x = lsq_linear(L.T, solve_triangular(L, g, lower=True), bounds=(lo, hi), method="bvls").x
+        return {n: float(x[k + j]) for j, n in enumerate(self.base.expression_names)}
+
+    def expression_displacement(self, weights: dict, scale: float = 1.0, rotvec=None) -> np.ndarray:
+        """s R sum_k e_k E_k: the fitted expression's displacement in the base frame (mm)."""
+        from .prior import rotation_from_vector
+
+        b = self.base
+        D = np.zeros((b.n_vertices, 3))
+        for name, w in weights.items():
+            if name in b.expression_names and abs(w) >= self.min_weight:
+                D += float(w) * b.expression[b.expression_names.index(name)]
+        R = np.eye(3) if rotvec is None else rotation_from_vector(rotvec)
+        return float(scale) * D @ R.T
+
+    def neutral(self, vertices: np.ndarray, expressions: dict | None = None, scale: float = 1.0, rotvec=None):
+        """(neutral head, weights removed, source): ``V - s R sum e_k E_k`` with the wrap's
+        weights and similarity when given, else weights fitted here (identity rotation)."""
+        V = np.asarray(vertices, float)
+        source = "wrap"
+        if expressions is None:
+            expressions, scale, rotvec, source = self.fit_expressions(V), 1.0, None, "fit"
+        kept = {n: float(w) for n, w in expressions.items()
+                if n in self.base.expression_names and abs(w) >= self.min_weight}
+        return V - self.expression_displacement(kept, scale, rotvec), kept, source
 
     def _jaw_model(self):
         """Normal equations of the face-region model fit (fixed: the base's topology and modes),
@@ -181,7 +265,28 @@ class MouthStabilizer:
         r = (np.asarray(vertices, float)[face] - self.base.vertices[face]).reshape(-1) / self.fit_sigma_mm
         return float(cho_solve(cf, A.T @ r)[k])
 
-    def transform(self, vertices: np.ndarray) -> StabilizeResult:
+    def transform(self, vertices: np.ndarray, expressions: dict | None = None, scale: float = 1.0,
+                  rotvec=None) -> StabilizeResult:
+        """Stabilize a wrapped head (base topology, base frame, mm). With ``neutralize``, the
+        expression is removed first (``neutral``: the wrap's weights ``expressions`` with its
+        prior similarity ``scale``/``rotvec``, or weights fitted here when None), then a mouth
+        still open is closed; without it only the open jaw is closed (the session-2 method)."""
+        if not self.neutralize:
+            return self._close(vertices)
+        V = np.asarray(vertices, float)
+        before = mouth_opening(V, self.contours)
+        G, kept, source = self.neutral(V, expressions, scale, rotvec)
+        res = self._close(G)
+        moved = float(np.linalg.norm(G - V, axis=1).max())
+        log.info("stabilize: removed %d expression weights (%s, largest displacement %.2f mm): %s", len(kept), source,
+                 moved, {k: round(v, 2) for k, v in kept.items() if v > 0.1})
+        free = res.free | (np.linalg.norm(G - V, axis=1) > 1e-6)
+        # jaw_open: the whole jaw weight found (removed with the expression + any the closing fitted).
+        return StabilizeResult(res.vertices, res.was_open or before > self.open_threshold_mm, before,
+                               res.opening_after_mm, free, kept.get("jawOpen", 0.0) + res.jaw_open,
+                               res.model_opening_mm, kept, source, moved)
+
+    def _close(self, vertices: np.ndarray) -> StabilizeResult:
         import igl
 
         V = np.asarray(vertices, float)

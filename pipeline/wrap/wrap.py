@@ -41,6 +41,12 @@ DEFAULTS = {
     "prior_fit_pose": True,        # fit a similarity with the modes (the landmark alignment is rough)
     "prior_robust_mm": 0.5,        # Geman-McClure scale of the dense point-to-plane residuals
     "prior_sigma_mm": 1.0,         # noise of one dense row against the N(0,1) mode prior
+    # Expressions fitted with the identity (``prior.fit_shape_prior``): ICT's 53 ARKit-style
+    # blendshapes, weights box-constrained to [0, 1], with a weak ridge lambda_e ||e||^2.
+    "prior_expressions": "all",
+    "prior_expression_bounds": [0.0, 1.0],
+    "prior_expression_prior": 0.1,
+    "prior_expression_l1": 0.0,    # lasso lambda_1 sum e_k on the (non-negative) weights
     # Two stiffness levels after the prior (a third, alpha 3, measured 0.87 vs 0.90 mm out of
     # span and 0.31 vs 0.30 mm with detected landmarks, for one more factorization per process).
     # Landmarks only at the coarse level: the fine level follows the dense term alone.
@@ -127,7 +133,10 @@ class Wrapper:
                                          landmark_weight=p["prior_landmark_weight"],
                                          landmark_iterations=p["prior_landmark_iterations"],
                                          fit_pose=p["prior_fit_pose"], robust_mm=p["prior_robust_mm"],
-                                         sigma_mm=p["prior_sigma_mm"],
+                                         sigma_mm=p["prior_sigma_mm"], expressions=p["prior_expressions"],
+                                         expression_bounds=p["prior_expression_bounds"],
+                                         expression_prior=p["prior_expression_prior"],
+                                         expression_l1=p["prior_expression_l1"],
                                          landmark_index=idx, max_distance_mm=p["max_distance_mm"][0])
         t_prior = time.perf_counter() - t0
         res = self.nicp(with_ears).register(vertices, faces, targets, conf, init_vertices=init, surface=surface)
@@ -141,6 +150,10 @@ class Wrapper:
             "distance_p95_mm": float(np.percentile(d[res.valid], 95)) if res.valid.any() else float("nan"),
             "landmark_error_mean_mm": float(np.average(lm_err, weights=np.maximum(conf, 1e-9))),
             "jaw_open_prior": float(coef.get("jawOpen", float("nan"))) if coef else None,
+            # Expression weights the prior found (those above 0.01; all are in wrap.npz): the
+            # stabilizer removes them to give the neutral face.
+            "expressions": {k: round(float(v), 4) for k, v in coef.items()
+                            if k in self.base.expression_names and abs(v) > 0.01},
             # The similarity the prior fit added to the landmark alignment (its error, for QA).
             "prior_scale": float(coef["scale"]) if "scale" in coef else None,
             "prior_rotation_deg": float(coef["rotation_deg"]) if "rotation_deg" in coef else None,
