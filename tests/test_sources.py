@@ -130,6 +130,12 @@ def test_surrey_scan(tmp_path):
     true = trimesh.Trimesh(gt["surface_vertices"], gt["surface_faces"], process=False)
     dj = _closest_on(true.vertices, true.faces, J)[2] * float(gt["to_mm"])
     assert len(J) == 35 and dj.max() < 1e-3
+    from pipeline.data.sources import jaw_contour_error_mm, surface_distance_mm
+
+    assert jaw_contour_error_mm(J[::4], gt).max() < 1e-6
+    assert jaw_contour_error_mm(J[::4] + [0, 0, 5.0 / float(gt["to_mm"])], gt).min() > 0.5
+    ds, on_face = surface_distance_mm(gt["landmarks68"][17:36], gt)
+    assert ds.max() < 1e-3 and on_face.mean() > 0.9
     assert 0.6 < gt["surface_face_mask"].mean() < 0.98
     # Idempotent: a second call reuses the scan.
     mtime = (sdir / "status.json").stat().st_mtime_ns
@@ -137,3 +143,48 @@ def test_surrey_scan(tmp_path):
     assert (sdir / "status.json").stat().st_mtime_ns == mtime
     with pytest.raises(ValueError, match="holds evaluation set"):
         make_eval_set("surrey", tmp_path, 1, seed=REPORT_SEED)
+
+
+@needs_surrey
+def test_surrey_texture_bake():
+    """The texture of ``surrey_painted`` is painted per texel through the Loop-subdivided Surrey
+    texcoords: lips red, eye whites bright, brows dark, where the landmarks say."""
+    from pipeline.data.sources import _bake_texture, _loop
+
+    m = load_surrey()
+    Vd, Fd = _loop(m.mean, m.triangles, 1)
+    UVd = _loop(np.c_[m.texcoords, np.zeros(m.n_vertices)], m.triangles, 1)[0][:, :2]
+    L = m.landmarks68(Vd[: m.n_vertices])
+    size = 256
+    img = _bake_texture(UVd, Vd, L, size, np.random.default_rng(0)).astype(float)
+
+    def texel(k):  # colour at the UV of model vertex k (OBJ convention, v up)
+        u, v = UVd[k]
+        return img[min(int((1 - v) * size), size - 1), min(int(u * size), size - 1)]
+
+    skin = np.mean([texel(k) for k in m.ibug_vertex[[27, 28, 29]]], axis=0)  # nose bridge
+    lip = np.mean([texel(k) for k in m.ibug_vertex[[51, 57]]], axis=0)
+    brow = np.mean([texel(k) for k in m.ibug_vertex[[19, 24]]], axis=0)
+    assert lip[1] < 0.8 * skin[1] and lip[0] > lip[1] + 20          # red lips
+    assert brow.sum() < 0.6 * skin.sum()                             # dark brows
+
+
+def test_meshmonk_set(tmp_path):
+    if not set_available("meshmonk"):
+        pytest.skip("MeshMonk demo face not in ../shared")
+    from pipeline.data.sources import MESHMONK_IBUG, jaw_contour_error_mm, surface_distance_mm
+
+    dirs = make_eval_set("meshmonk", tmp_path, 3)
+    assert len(dirs) == 1
+    gt = load_ground_truth(dirs[0])
+    ok = np.isfinite(gt["landmarks68"]).all(1)
+    assert sorted(np.where(ok)[0]) == sorted(MESHMONK_IBUG) and str(gt["unit"]) == "mm"
+    d = _landmark_to_mesh_mm(dirs[0], gt)
+    assert np.nanmax(d) < 1.0                                        # reference points on the real scan
+    ds, on_face = surface_distance_mm(gt["landmarks68"][ok], gt)
+    assert np.allclose(ds, d[ok], atol=1e-4) and on_face.all()
+    assert np.isnan(jaw_contour_error_mm(gt["landmarks68"][ok], gt)).all()
+    # The scan is the upstream file, byte for byte.
+    from pipeline.data.sources import MESHMONK_DIR
+
+    assert (dirs[0] / "scan.obj").read_bytes() == (MESHMONK_DIR / "DemoFace_10K.obj").read_bytes()

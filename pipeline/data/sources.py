@@ -25,6 +25,8 @@ API::
     ground_truth_path(scan_dir) -> Path           # <folder>/ground_truth/<id>/ground_truth.npz
     load_ground_truth(scan_dir) -> dict           # the npz as a dict (strings as str)
     ensure_clean(scan_dirs) -> list[Path]         # <folder>/clean/<id>/status.json, cleaned when missing
+    surface_distance_mm(points, gt) -> (d_mm, on_face)   # raw-frame points to the true surface
+    jaw_contour_error_mm(points, gt) -> (n,) mm          # raw-frame jaw points to the contour polyline
 
 Layout (as ``scan3dmm demo-data`` writes it, so the demo readers and ``ensure_clean_scans``-style
 loops work): ``folder/scans/<id>/scan.{obj,ply}`` (+ ``scan.mtl`` and a PNG for the textured
@@ -600,6 +602,32 @@ def make_eval_set(name: str, folder: str | Path, n: int, seed: int = DEV_SEED) -
     return out
 
 
+def surface_distance_mm(points: np.ndarray, gt: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (mm) of raw-frame ``points`` to the true noise-free surface of ``gt`` and whether
+    the closest surface point lies in the face region (all three vertices of its triangle in
+    ``surface_face_mask``): a wrap or a landmark set scored against the surface, not a vertex
+    correspondence."""
+    tri, _, d = _closest_on(gt["surface_vertices"], gt["surface_faces"], np.asarray(points, float))
+    on_face = np.asarray(gt["surface_face_mask"], bool)[np.asarray(gt["surface_faces"])[tri]].all(1)
+    return d * float(gt["to_mm"]), on_face
+
+
+def jaw_contour_error_mm(points: np.ndarray, gt: dict) -> np.ndarray:
+    """Distance (mm) of raw-frame jaw points (e.g. iBUG 0-16) to the ground-truth jaw contour
+    polyline ``gt["jaw_contour"]`` (Surrey: the model's contour vertices on the true surface;
+    ICT: the 17 jaw landmarks; MeshMonk: none, all NaN). Point-to-segment distance, min over
+    the segments."""
+    P = np.asarray(points, float)
+    J = np.asarray(gt["jaw_contour"], float)
+    if len(J) < 2:
+        return np.full(len(P), np.nan)
+    a, b = J[:-1], J[1:]
+    ab = b - a
+    t = np.clip(np.einsum("psk,sk->ps", P[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-18), 0, 1)
+    q = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(P[:, None] - q, axis=2).min(1) * float(gt["to_mm"])
+
+
 def ensure_clean(scan_dirs: list[str | Path]) -> list[Path]:
     """Clean each scan folder of ``make_eval_set`` into ``<folder>/clean/<id>`` (``scan3dmm
     clean`` with default parameters) when missing; returns the clean ``status.json`` paths, the
@@ -617,5 +645,5 @@ def ensure_clean(scan_dirs: list[str | Path]) -> list[Path]:
 
 
 __all__ = ["EVAL_SETS", "DEV_SEED", "REPORT_SEED", "EvalScan", "set_available", "make_eval_set", "make_eval_scan",
-           "write_eval_scan", "ensure_clean", "ground_truth_path", "load_ground_truth", "ict_expression_mix", "ICT_MIXES",
+           "write_eval_scan", "ensure_clean", "surface_distance_mm", "jaw_contour_error_mm", "ground_truth_path", "load_ground_truth", "ict_expression_mix", "ICT_MIXES",
            "paint_face_points", "SurreyScanConfig", "MESHMONK_DIR", "MESHMONK_IBUG"]
