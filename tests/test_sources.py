@@ -9,8 +9,8 @@ import trimesh
 
 from pipeline.core.base_model import INNER51, load_base
 from pipeline.core.io import load_mesh
-from pipeline.data.sources import (DEV_SEED, EVAL_SETS, REPORT_SEED, _closest_on, load_ground_truth, make_eval_set,
-                                   set_available)
+from pipeline.data.sources import (DEV_SEED, EVAL_SETS, REPORT_SEED, ROOT, _closest_on, load_ground_truth,
+                                   make_eval_set, set_available)
 from pipeline.data.surrey import load_surrey, surrey_available
 
 needs_surrey = pytest.mark.skipif(not surrey_available(), reason="Surrey Face Model not in ../shared")
@@ -81,6 +81,7 @@ def test_ict_eye_hole_and_round_trip(ict_eye_hole):
     hole = slice(36, 42) if gt["eye_hole"] == "right" else slice(42, 48)
     other = slice(42, 48) if gt["eye_hole"] == "right" else slice(36, 42)
     assert 16.0 <= float(gt["eye_hole_radius_mm"]) <= 20.0
+    assert float(gt["mouth_open_mm"]) >= 0.0
     assert d[hole].min() > 3.0                          # the eye's landmark surface is gone
     assert np.median(d[other]) < 1.5                    # the other eye is there
     # Units and pose round trip: the inner landmarks away from the hole lie on the raw mesh within the noise.
@@ -143,6 +144,9 @@ def test_surrey_scan(tmp_path):
     assert (sdir / "status.json").stat().st_mtime_ns == mtime
     with pytest.raises(ValueError, match="holds evaluation set"):
         make_eval_set("surrey", tmp_path, 1, seed=REPORT_SEED)
+    with pytest.raises(ValueError, match="inside the repository"):
+        make_eval_set("surrey", ROOT / "reports" / "surrey-tmp", 1)
+    assert not (ROOT / "reports" / "surrey-tmp").exists()
 
 
 @needs_surrey

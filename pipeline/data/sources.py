@@ -25,6 +25,7 @@ API::
     ground_truth_path(scan_dir) -> Path           # <folder>/ground_truth/<id>/ground_truth.npz
     load_ground_truth(scan_dir) -> dict           # the npz as a dict (strings as str)
     ensure_clean(scan_dirs) -> list[Path]         # <folder>/clean/<id>/status.json, cleaned when missing
+    eval_set_dir(name, seed=DEV_SEED, root=None) -> Path # shared cache: $SCAN3DMM_EVALSETS or /tmp/scan3dmm-evalsets
     surface_distance_mm(points, gt) -> (d_mm, on_face)   # raw-frame points to the true surface
     jaw_contour_error_mm(points, gt) -> (n,) mm          # raw-frame jaw points to the contour polyline
 
@@ -39,22 +40,40 @@ noise-free surface the scan was taken from), ``surface_face_mask`` (per surface 
 region), ``unit``, ``to_mm``, ``expression_names``/``expression_weights``, ``source`` ("ict",
 "surrey", "meshmonk"), ``scan_from_base`` (4x4, raw = T @ base-frame mm; exact for ICT, a rigid
 Kabsch fit of the head's defined inner-51 landmarks to the ICT base head's for Surrey, of the 5
-points for MeshMonk; ``scan_from_base_source`` says which), ``jaw_open``, ``noise_sigma_mm``.
+points for MeshMonk; ``scan_from_base_source`` says which), ``jaw_open`` (ICT's jawOpen weight;
+0 for the others), ``mouth_open_mm`` (lip gap iBUG 62-66 on the true head), ``noise_sigma_mm``.
 ICT sets add the demo keys (``vertices`` base topology, ``vertices_closed``, ``ear_landmarks``,
 ``identity``...) and ``vertices_neutral`` (same identity, no expression: the mouth-stabilization
-target); ``ict_eye_hole`` adds ``eye_hole`` and ``eye_hole_radius_mm``. Surrey sets add
-``jaw_contour`` (polyline on the true surface, ``SurreyModel.jaw_contour_vertices``),
-``model_vertices``/``model_faces`` (the 3,448-vertex head) and ``alpha``.
+target); ``ict_eye_hole`` adds ``eye_hole`` and ``eye_hole_radius_mm``. ``jaw_contour`` (m, 3)
+is the jaw polyline to score the jaw against (``jaw_contour_error_mm``): for Surrey the model's
+35 contour vertices on the true surface (``SurreyModel.jaw_contour_vertices``), for ICT the 17
+jaw landmarks, for MeshMonk empty. Surrey sets add ``model_vertices``/``model_faces`` (the
+3,448-vertex head), ``scan_from_model`` and ``alpha``.
+
+Scanning (the synthetic sets; the demo generator's helpers are called, not copied): dense
+samples of the true surface (ICT: 160k over head, eyeballs and teeth as the demo; Surrey: 100k
+over the Loop-subdivided face, ~0.6 mm apart), holes (ICT: nostrils, under the chin, behind the
+ears, random occlusions; Surrey: nostrils, under the chin, a hairline cut 25-50 mm above the
+brows with p=0.6, 1-3 occlusions of 8-20 mm radius kept 5 mm off the inner 51), sensor noise
+N(0, sigma) along the normal with sigma ~ U(0.08, 0.25) mm per scan, colour noise 4/255,
+screened Poisson (depth 8, density-trimmed, trimmed 2.5 mm from the data: a new topology,
+75-150k vertices), junk (``synth.add_junk``: floating blobs, duplicated and unreferenced
+vertices, non-manifold fins, degenerate faces), a uniform random rotation, a N(0, 200 mm)
+translation and the unit mm, cm or m.
 
 Example::
 
-    from pipeline.data.sources import EVAL_SETS, DEV_SEED, make_eval_set, load_ground_truth, set_available
+    from pipeline.data.sources import (EVAL_SETS, DEV_SEED, ensure_clean, eval_set_dir, make_eval_set,
+                                       load_ground_truth, set_available, jaw_contour_error_mm)
     for name in EVAL_SETS:
         if not set_available(name):
-            continue
-        for scan_dir in make_eval_set(name, f"/tmp/evalsets/{name}-{DEV_SEED}", n=3, seed=DEV_SEED):
+            continue                                          # e.g. no ../shared in a fresh clone
+        dirs = make_eval_set(name, eval_set_dir(name, DEV_SEED), n=3, seed=DEV_SEED)
+        for scan_dir, clean_status in zip(dirs, ensure_clean(dirs)):
             gt = load_ground_truth(scan_dir)
-            L_mm = gt["landmarks68"] * gt["to_mm"]           # raw frame, mm
+            L_mm = gt["landmarks68"] * gt["to_mm"]            # raw frame in mm (NaN where undefined)
+            # ... run a stage on clean_status, map its points back to the raw frame, then e.g.
+            # jaw_contour_error_mm(points_raw[:17], gt)
 """
 from __future__ import annotations
 
@@ -79,7 +98,7 @@ MESHMONK_IBUG = (39, 42, 30, 48, 54)  # DemoFaceLandmarks.csv rows: endocanthion
 # Seeds disjoint from the demo datasets the benchmarks use (0; 1 = the landmark calibration; 5, 7).
 DEV_SEED = 1201
 REPORT_SEED = 1202
-GENERATOR_VERSION = 1  # bump when a set's scans change: folders made by another version are remade
+GENERATOR_VERSION = 2  # bump when a set's scans change: folders made by another version are remade
 
 EVAL_SETS = {
     "ict_neutral": "ICT heads from the demo generator (neutral, a third with the jaw slightly open), "
@@ -123,6 +142,14 @@ def set_available(name: str) -> bool:
     if name == "meshmonk":
         return (MESHMONK_DIR / "DemoFace_10K.obj").is_file() and (MESHMONK_DIR / "DemoFaceLandmarks.csv").is_file()
     return True
+
+
+def eval_set_dir(name: str, seed: int = DEV_SEED, root: str | Path | None = None) -> Path:
+    """The shared cache folder of a set: ``root/<name>-<seed>`` with ``root`` the environment's
+    ``SCAN3DMM_EVALSETS`` or ``/tmp/scan3dmm-evalsets``, so the benchmarks reuse each other's
+    scans (never inside the repository: Surrey-derived data must not be committed)."""
+    root = Path(root or os.environ.get("SCAN3DMM_EVALSETS", "/tmp/scan3dmm-evalsets"))
+    return root / f"{name}-{int(seed)}"
 
 
 def scan_ids(n: int) -> list[str]:
@@ -177,6 +204,11 @@ def _pose(rng: np.random.Generator, units=("mm", "cm", "m")) -> tuple[np.ndarray
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = s * R, s * t
     return T, unit
+
+
+def _mouth_open_mm(L: np.ndarray, to_mm) -> float:
+    """Lip gap: distance between the inner-lip midpoints iBUG 62 and 66 (NaN if undefined)."""
+    return float(np.linalg.norm(L[62] - L[66]) * float(to_mm))
 
 
 def _expression_arrays(expr: dict) -> dict:
@@ -253,7 +285,7 @@ def _make_ict(name: str, index: int, seed: int) -> EvalScan:
         "source": "ict", "set": name, "vertices_neutral": gt["vertices_closed"],
         "surface_vertices": gt["vertices"], "surface_faces": np.asarray(base.faces, np.int64),
         "surface_face_mask": np.asarray(base.face_mask, bool), "scan_from_base_source": "exact",
-        "jaw_contour": gt["landmarks68"][:17],
+        "jaw_contour": gt["landmarks68"][:17], "mouth_open_mm": _mouth_open_mm(gt["landmarks68"], gt["to_mm"]),
     })
     ext = "obj" if index % 2 == 0 else "ply"
     metrics = {"unit": s.unit, "group": s.group, "injected": s.injected, "expression": expr, **extra,
@@ -463,6 +495,7 @@ def _make_surrey(name: str, index: int, seed: int, cfg: SurreyScanConfig | None 
         "scan_from_base_source": "rigid Kabsch of the head's inner-51 landmarks to the ICT base head's",
         "unit": unit, "to_mm": 1.0 / synth.UNITS[unit], "noise_sigma_mm": sigma, "jaw_open": 0.0,
         "group": "surrey", "texture": form, **_expression_arrays(info["expression"]),
+        "mouth_open_mm": _mouth_open_mm(L, 1.0),
     }
     metrics = {"unit": unit, "group": "surrey", "injected": injected, "expression": info["expression"],
                "noise_sigma_mm": sigma, "form": form}
@@ -500,7 +533,7 @@ def _make_meshmonk(name: str, index: int, seed: int) -> EvalScan:
         "surface_faces": np.asarray(mesh.faces, np.int64), "surface_face_mask": np.ones(len(V), bool),
         "scan_from_base": model_from_base, "scan_from_base_source": "rigid Kabsch of the 5 reference points",
         "jaw_contour": np.zeros((0, 3)), "unit": "mm", "to_mm": 1.0, "noise_sigma_mm": float("nan"),
-        "jaw_open": 0.0, "group": "real", **_expression_arrays({}),
+        "jaw_open": 0.0, "group": "real", **_expression_arrays({}), "mouth_open_mm": float("nan"),
     }
     return EvalScan("s000", mesh, "obj", gt, {"unit": "mm", "group": "real", "file": str(obj)},
                     raw_bytes=obj.read_bytes())
@@ -578,6 +611,9 @@ def make_eval_set(name: str, folder: str | Path, n: int, seed: int = DEV_SEED) -
     if name not in EVAL_SETS:
         raise KeyError(f"unknown evaluation set {name!r} (have {', '.join(EVAL_SETS)})")
     folder = Path(folder)
+    if folder.resolve() == ROOT or ROOT in folder.resolve().parents:
+        raise ValueError(f"{folder} is inside the repository {ROOT}: evaluation scans (Surrey-derived, "
+                         "non-commercial) must be written outside it, e.g. eval_set_dir(name, seed)")
     if name == "meshmonk":
         n = min(n, 1)
     info = folder / "eval_set.json"
@@ -645,5 +681,6 @@ def ensure_clean(scan_dirs: list[str | Path]) -> list[Path]:
 
 
 __all__ = ["EVAL_SETS", "DEV_SEED", "REPORT_SEED", "EvalScan", "set_available", "make_eval_set", "make_eval_scan",
-           "write_eval_scan", "ensure_clean", "surface_distance_mm", "jaw_contour_error_mm", "ground_truth_path", "load_ground_truth", "ict_expression_mix", "ICT_MIXES",
-           "paint_face_points", "SurreyScanConfig", "MESHMONK_DIR", "MESHMONK_IBUG"]
+           "write_eval_scan", "ensure_clean", "eval_set_dir", "surface_distance_mm", "jaw_contour_error_mm",
+           "ground_truth_path", "load_ground_truth", "ict_expression_mix", "ICT_MIXES", "paint_face_points",
+           "SurreyScanConfig", "MESHMONK_DIR", "MESHMONK_IBUG"]
