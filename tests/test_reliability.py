@@ -111,7 +111,7 @@ def test_small_group_is_recorded_and_downstream_fails_alone(tmp_path):
     assert main(["export-model", str(mdir / "status.json"), "--glb", str(models / "model.glb"),
                  "--out", str(mdir / "export"), "--record-failure", "-q"]) == 0
     ex = read_json(mdir / "export" / "status.json")
-    assert not ex["ok"] and ex["reason"].startswith("upstream model failed: group all: model not built")
+    assert not ex["ok"] and ex["reason"].startswith("upstream model failed for all: group all: model not built")
     meas = tmp_path / "measure" / "all"
     assert main(["bind-measurements", str(mdir / "status.json"), *ins, "--out", str(meas),
                  "--record-failure", "-q"]) == 0

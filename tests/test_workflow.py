@@ -65,3 +65,54 @@ def test_config_is_validated(tmp_path):
     r = _snakemake(cfg, "-n")
     assert r.returncode != 0
     assert "n_scans" in (r.stdout + r.stderr)
+
+
+def _records(out: Path, pattern: str) -> dict:
+    return {p.parent.name if p.parent.name != "export" else p.parent.parent.name + "/export":
+            json.loads(p.read_text()) for p in sorted(out.glob(pattern))}
+
+
+@pytest.mark.slow
+def test_builds_of_any_size(tmp_path):
+    """1, 2 and 3 demo scans, then a folder of those 3 scans without groups or splits: every build
+    ends with the index page and exit 0; groups too small for a model are recorded with the
+    reason; build outputs stay under `out`; the demo-only examples run only when asked for.
+    The builds share one `out` (mtime rerun triggers), so each adds only what changed."""
+    out = tmp_path / "out"
+    repo_models = sorted(p.name for p in (ROOT / "models").iterdir())
+    for n in (1, 2, 3):
+        cfg = tmp_path / f"demo{n}.yaml"
+        cfg.write_text(f"out: {out}\nexamples: false\ninput:\n  demo:\n    n_scans: {n}\n")
+        r = _snakemake(cfg, "--rerun-triggers", "mtime")
+        assert r.returncode == 0, f"{n} scans: " + r.stderr[-3000:]
+        assert (out / "index.html").is_file()
+        qa = json.loads(json.dumps(__import__("pandas").read_csv(out / "qa.csv").to_dict("records")))
+        assert len(qa) == n and all(row["ok"] for row in qa), qa
+        models = _records(out, "model/*/status.json")
+        # demo groups alternate female/male: with 3 scans female has 2 heads, male 1
+        assert set(models) == ({"female"} if n == 1 else {"female", "male"})
+        for g, st in models.items():
+            assert not st["ok"] and "a part-based model needs >= 3" in st["reason"], (g, st)
+        for g, st in _records(out, "measure/*/status.json").items():
+            assert st["reason"].startswith("upstream model failed"), (g, st)
+        assert n < 3 or "only 2 usable heads" in (out / "index.html").read_text()
+    assert not (out / "rig").exists() and not (out / "map_edit").exists()
+    # A folder of the same 3 scans (no groups, no splits): one group "all" of 3 heads.
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    for sid in ("s000", "s001", "s002"):
+        src = next((out / "data" / "scans" / sid).glob("scan.*"))
+        shutil.copy2(src, folder / f"{sid}{src.suffix}")   # keep the mtime: per-scan results are reused
+    cfg = tmp_path / "folder.yaml"
+    cfg.write_text(f"out: {out}\ninput:\n  folder: {folder}\n")
+    r = _snakemake(cfg, "--rerun-triggers", "mtime")
+    assert r.returncode == 0, r.stderr[-3000:]
+    model = json.loads((out / "model" / "all" / "status.json").read_text())
+    assert model["ok"] and model["metrics"]["n_heads"] == 3, model
+    assert (out / "models" / "all" / "model.npz").is_file() and (out / "models" / "all" / "model.glb").is_file()
+    bind = json.loads((out / "measure" / "all" / "status.json").read_text())
+    assert bind["ok"] and bind["metrics"]["n_val"] == 0 and "no validation heads given" in bind["metrics"]["split"]
+    assert not (out / "rig").exists() and not (out / "map_edit").exists()
+    assert sorted(p.name for p in (ROOT / "models").iterdir()) == repo_models   # nothing written into the repo
+    html = (out / "index.html").read_text()
+    assert "measure/all/report.html" in html and "model/all/report.html" in html

@@ -8,7 +8,7 @@ Every per-scan stage writes ``<out>/status.json``::
 
 A failing scan writes ``ok: false`` with a one-line reason instead of crashing the build, so
 the rest of the dataset goes on and reports list what failed and why. A downstream stage that
-receives a failed upstream record fails alone with ``upstream <stage> failed: <reason>``.
+receives a failed upstream record fails alone with ``upstream <stage> failed for <scan>: <reason>``.
 """
 from __future__ import annotations
 
@@ -67,7 +67,7 @@ def require_ok(path: str | Path) -> tuple[StageStatus, Path]:
     st = read_status(path)
     folder = Path(path) if Path(path).is_dir() else Path(path).parent
     if not st.ok:
-        raise UpstreamFailed(f"upstream {st.stage} failed: {st.reason}")
+        raise UpstreamFailed(f"upstream {st.stage} failed for {st.scan}: {st.reason}")
     return st, folder
 
 

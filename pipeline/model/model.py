@@ -78,7 +78,7 @@ class PartBasedModel:
 def model_path_of(path: str | Path) -> Path:
     """The model file an input stands for: a ``model.npz`` itself, or a build-model record
     (``status.json`` or its folder), whose ``outputs["model"]`` names the file. A failed record
-    raises ``UpstreamFailed`` ("upstream model failed: <reason>")."""
+    raises ``UpstreamFailed`` ("upstream model failed for <group>: <reason>")."""
     from ..core.status import require_ok
 
     path = Path(path)
