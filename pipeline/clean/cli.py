@@ -45,8 +45,9 @@ def save_meshset(ms, path: Path, colour: dict | None = None) -> None:
         save_mesh(mesh_of(ms, colour), path)
         return
     m = ms.current_mesh()
+    vc = m.has_vertex_color() and (colour is None or colour.get("kind", "vertex") == "vertex")
     with atomic_path(path) as tmp:
-        ms.save_current_mesh(str(tmp), save_vertex_color=m.has_vertex_color(), save_vertex_quality=False,
+        ms.save_current_mesh(str(tmp), save_vertex_color=vc, save_vertex_quality=False,
                              save_textures=False, binary=True)
 
 
@@ -68,7 +69,9 @@ def clean_one(scan: str, out: str, params, record_failure: bool = False, scan_id
         info["source"] = str(src)
         st.metrics = info
         try:
-            write_bytes(out / "thumbnail.png", _thumbnail(ms))
+            from .repair import mesh_of
+
+            write_bytes(out / "thumbnail.png", _thumbnail(mesh_of(ms, colour)))
         except Exception as exc:  # noqa: BLE001 - a missing picture must not fail the scan
             log.warning("%s: no thumbnail (%s)", st.scan, exc)
             st.outputs.pop("thumbnail")
@@ -85,19 +88,13 @@ def _short(q: dict) -> str:
     return ",".join(str(q.get(k, 0)) for k in keys)
 
 
-def _thumbnail(ms) -> bytes:
-    """Shaded picture along the scan's least-variance axis (the scan's pose is still unknown)."""
-    import trimesh
-
+def _thumbnail(tm) -> bytes:
+    """Shaded picture (in the scan's colours or texture) along the scan's least-variance axis
+    (the scan's pose is still unknown)."""
     from ..core.render import thumbnail
     from ..core.report import encode_png
 
-    m = ms.current_mesh()
-    V, F = m.vertex_matrix(), m.face_matrix()
-    kw = {}
-    if m.has_vertex_color():
-        kw["vertex_colors"] = (np.clip(m.vertex_color_matrix(), 0, 1) * 255).astype(np.uint8)
-    tm = trimesh.Trimesh(V, F, process=False, **kw)
+    V = np.asarray(tm.vertices)
     C = V - V.mean(0)
     _, _, vt = np.linalg.svd(C[:: max(1, len(C) // 5000)], full_matrices=False)
     d = vt[2]

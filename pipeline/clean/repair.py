@@ -221,10 +221,9 @@ def clean_scan(path: str, params: CleanParams | None = None):
             "n_vertices_raw": int(len(V0)), "n_faces_raw": int(len(F0)),
             "n_vertices": int(len(V)), "n_faces": int(len(F)),
             "qa_before": before, "qa_after": after,
-            "has_color": bool(ms.current_mesh().has_vertex_color()),
+            "has_color": colour["kind"] == "vertex",
             "has_texture": colour["image"] is not None,
-            "colour": "texture" if colour["image"] is not None else
-                      ("vertex" if ms.current_mesh().has_vertex_color() else "none"),
+            "colour": colour["kind"] or "none",
             "warnings": list(raw.metadata.get("colour_warnings", []))}
     if colour["image"] is not None:
         info["texture_size"] = list(colour["image"].shape[1::-1])
@@ -272,7 +271,9 @@ def meshset_from(raw):
         ms.add_mesh(ml.Mesh(V, F, **kw), "scan")
     cm = ms.current_mesh()
     cm.add_face_custom_scalar_attribute(np.arange(1, cm.face_number() + 1, dtype=float), "scan3dmm_birth")
-    return ms, {"image": image, "format": raw.metadata.get("texture_format")}
+    # pymeshlab meshes made from arrays always carry (white) vertex colours: the kind says
+    # whether the scan had any
+    return ms, {"image": image, "format": raw.metadata.get("texture_format"), "kind": kind}
 
 
 def _texture_new_faces(ms) -> int:
@@ -316,10 +317,7 @@ def _texture_new_faces(ms) -> int:
 def _mesh_with_wedges(m, wedges):
     import pymeshlab as ml
 
-    kw = {"w_tex_coords_matrix": wedges}
-    if m.has_vertex_color():
-        kw["v_color_matrix"] = m.vertex_color_matrix()
-    return ml.Mesh(m.vertex_matrix(), m.face_matrix(), **kw)
+    return ml.Mesh(m.vertex_matrix(), m.face_matrix(), w_tex_coords_matrix=wedges)
 
 
 def mesh_of(ms, colour: dict | None = None):
@@ -342,7 +340,7 @@ def mesh_of(ms, colour: dict | None = None):
         tm.metadata.update({"uv": uv, "faces_uv": fuv, "texture_format": colour.get("format") or "PNG"})
         return tm
     kw = {}
-    if m.has_vertex_color():
+    if colour.get("kind") == "vertex" and m.has_vertex_color():
         kw["vertex_colors"] = np.round(np.clip(m.vertex_color_matrix(), 0, 1) * 255).astype(np.uint8)
     return trimesh.Trimesh(V, F, process=False, **kw)
 

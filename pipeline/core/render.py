@@ -169,11 +169,19 @@ def _pyrender_mesh(mesh, use_color: bool, smooth: bool):
     kind = colour_kind(mesh) if use_color else None
     if kind == "texture":
         # The texture itself (pyrender samples it per pixel): one vertex per (vertex, UV) pair
-        # so seams are right; opaque, unlit-white base so the image is the albedo.
+        # so seams are right. pyrender lights the two differently: a vertex colour c multiplies
+        # the lit colour as is (out = (L c)^(1/2.2)), a texture is decoded from sRGB first
+        # (out = (L' lin(c))^(1/2.2)). The texture is handed over sRGB-encoded (lin(enc(c)) = c)
+        # with base factor L/L' = 0.93 (measured: uniform colours 0.2/0.5/0.8 then render
+        # within 4 grey levels of the same vertex colour), so a texture is shaded the way the
+        # detectors and the landmark calibration know from vertex colours; opaque (a scan's
+        # MTL ``d``/``Tr`` lines are not transparency).
         tm = split_for_rendering(mesh)
-        tex = pyrender.Texture(source=np.asarray(tm.visual.material.image.convert("RGB")), source_channels="RGB")
-        mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], baseColorTexture=tex,
-                                                 metallicFactor=0.0, roughnessFactor=1.0, alphaMode="OPAQUE")
+        c = np.asarray(tm.visual.material.image.convert("RGB"), float) / 255.0
+        enc = np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1.0 / 2.4) - 0.055)
+        tex = pyrender.Texture(source=np.clip(np.round(enc * 255.0), 0, 255).astype(np.uint8), source_channels="RGB")
+        mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[0.93, 0.93, 0.93, 1.0], baseColorTexture=tex,
+                                                 metallicFactor=0.2, roughnessFactor=0.8, alphaMode="OPAQUE")
         prim = pyrender.Primitive(positions=np.asarray(tm.vertices, np.float32),
                                   normals=np.asarray(tm.vertex_normals, np.float32) if smooth else None,
                                   texcoord_0=np.asarray(tm.visual.uv, np.float32),
