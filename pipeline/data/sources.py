@@ -42,7 +42,10 @@ region), ``unit``, ``to_mm``, ``expression_names``/``expression_weights``, ``sou
 Kabsch fit of the head's defined inner-51 landmarks to the ICT base head's for Surrey, of the 5
 points for MeshMonk; ``scan_from_base_source`` says which), ``jaw_open`` (ICT's jawOpen weight;
 0 for the others), ``mouth_open_mm`` (lip gap iBUG 62-66 on the true head), ``noise_sigma_mm``.
-ICT sets add the demo keys (``vertices`` base topology, ``vertices_closed``, ``ear_landmarks``,
+Scan i of ``ict_neutral``, ``ict_expression`` and ``ict_eye_hole`` with one seed is the same
+identity and skin (``synth.make_scan``'s random stream up to the sampling), so the three are
+paired by identity; pose, unit and junk differ (their draws follow data-dependent ones). ICT sets
+add the demo keys (``vertices`` base topology, ``vertices_closed``, ``ear_landmarks``,
 ``identity``...) and ``vertices_neutral`` (same identity, no expression: the mouth-stabilization
 target); ``ict_eye_hole`` adds ``eye_hole`` and ``eye_hole_radius_mm``. ``jaw_contour`` (m, 3)
 is the jaw polyline to score the jaw against (``jaw_contour_error_mm``): for Surrey the model's
@@ -98,7 +101,8 @@ MESHMONK_IBUG = (39, 42, 30, 48, 54)  # DemoFaceLandmarks.csv rows: endocanthion
 # Seeds disjoint from the demo datasets the benchmarks use (0; 1 = the landmark calibration; 5, 7).
 DEV_SEED = 1201
 REPORT_SEED = 1202
-GENERATOR_VERSION = 2  # bump when a set's scans change: folders made by another version are remade
+GENERATOR_VERSION = 2  # bump when every set's scans change: folders made by another version are remade
+SET_REVISION = {"surrey_painted": 1}  # bump one set's scans only (1: sensor noise on the texture)
 
 EVAL_SETS = {
     "ict_neutral": "ICT heads from the demo generator (neutral, a third with the jaw slightly open), "
@@ -107,7 +111,7 @@ EVAL_SETS = {
                       "jawOpen, brows, squint, mixed; random weights), scanned like the demo; the neutral "
                       "head of the same identity is in the ground truth",
     "ict_eye_hole": "ICT demo heads with a scanner hole (16-20 mm radius) across one eye "
-                    "(specular eye, glasses)",
+                    "(specular eye, glasses); scan i of the three ICT sets is the same identity (paired)",
     "surrey": "Surrey Face Model identities (real-scan PCA, no ICT modes), neutral, grey (no colour), "
               "Loop-densified, sampled + Poisson, noise, holes, hair cut-off, junk, any pose, mm/cm/m",
     "surrey_painted": "Surrey identities painted (skin with variation, brows, lips, eye whites/iris/pupil, "
@@ -409,7 +413,8 @@ def _closest_on(Vs: np.ndarray, Fs: np.ndarray, X: np.ndarray):
 def _bake_texture(UVd: np.ndarray, Vd: np.ndarray, L: np.ndarray, size: int, rng) -> np.ndarray:
     """A (size, size, 3) uint8 texture in OBJ convention (v up: row 0 is v = 1): each texel's 3D
     point on the face is interpolated linearly over the Delaunay triangulation of the dense UVs
-    (the UV layout is one chart without flips), then painted by ``paint_face_points``."""
+    (the UV layout is one chart without flips), then painted by ``paint_face_points``, plus
+    N(0, 4) photo noise per channel."""
     from scipy.interpolate import LinearNDInterpolator
 
     g = (np.arange(size) + 0.5) / size
@@ -420,6 +425,7 @@ def _bake_texture(UVd: np.ndarray, Vd: np.ndarray, L: np.ndarray, size: int, rng
     col = np.empty((len(q), 3))
     col[ok] = paint_face_points(P[ok], L, rng)
     col[~ok] = np.median(col[ok], axis=0)
+    col += rng.normal(scale=4.0, size=col.shape)  # photo noise, as the vertex colours get
     return np.clip(col, 0, 255).astype(np.uint8).reshape(size, size, 3)
 
 
@@ -554,7 +560,9 @@ def make_eval_scan(name: str, index: int, seed: int = DEV_SEED) -> EvalScan:
 
 
 def _params(name: str, seed: int, index: int) -> dict:
-    return {"set": name, "seed": int(seed), "index": int(index), "generator": GENERATOR_VERSION}
+    rev = SET_REVISION.get(name, 0)
+    return {"set": name, "seed": int(seed), "index": int(index),
+            "generator": GENERATOR_VERSION if not rev else f"{GENERATOR_VERSION}.{rev}"}
 
 
 def write_eval_scan(name: str, index: int, folder: str | Path, seed: int = DEV_SEED) -> Path:
