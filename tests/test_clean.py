@@ -142,3 +142,11 @@ def test_textured_scan_keeps_texture(tmp_path):
     out = load_mesh(tmp_path / "out" / st.outputs["mesh"])
     assert out.visual.kind == "texture" and out.visual.uv is not None
     assert np.ptp(out.vertices, axis=0).max() > 200  # now in mm
+    # the texture is carried: the MTL beside clean.obj names an image that is there, and the
+    # colours are the input's (same UV layout, same image)
+    mtl = (tmp_path / "out" / "clean.mtl").read_text()
+    tex = mtl.split("map_Kd", 1)[1].strip()
+    assert (tmp_path / "out" / tex).is_file() and st.metrics["colour"] == "texture"
+    from pipeline.core.colour import texture_image
+
+    np.testing.assert_array_equal(texture_image(out), np.asarray(img))
