@@ -169,7 +169,7 @@ def test_surrey_texture_bake():
     skin = np.mean([texel(k) for k in m.ibug_vertex[[27, 28, 29]]], axis=0)  # nose bridge
     lip = np.mean([texel(k) for k in m.ibug_vertex[[51, 57]]], axis=0)
     brow = np.mean([texel(k) for k in m.ibug_vertex[[19, 24]]], axis=0)
-    assert lip[1] < 0.8 * skin[1] and lip[0] > lip[1] + 20          # red lips
+    assert lip[1] < 0.8 * skin[1] and lip[0] / lip[1] > 1.3 * skin[0] / skin[1]   # red lips, any skin tone
     assert brow.sum() < 0.6 * skin.sum()                             # dark brows
 
 

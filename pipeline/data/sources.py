@@ -102,7 +102,15 @@ MESHMONK_IBUG = (39, 42, 30, 48, 54)  # DemoFaceLandmarks.csv rows: endocanthion
 DEV_SEED = 1201
 REPORT_SEED = 1202
 GENERATOR_VERSION = 2  # bump when every set's scans change: folders made by another version are remade
-SET_REVISION = {"surrey_painted": 1}  # bump one set's scans only (1: sensor noise on the texture)
+# Bump one set's scans only. surrey_painted 1: photo noise on the texture; 2 (and
+# surrey_expression 1): skin tones from the Monk Skin Tone scale.
+SET_REVISION = {"surrey_painted": 2, "surrey_expression": 1}
+
+# Monk Skin Tone scale (Google, 2022; CC-BY 4.0), tones 3-9 of 10: the skin colour of the painted
+# Surrey faces is interpolated along it (synth's demo palette draws R, G, B independently, which
+# also gives greenish skin; kept there for the demo scans' bit-identity).
+MONK_SKIN_TONES = np.array([[0xF7, 0xEA, 0xD0], [0xEA, 0xDA, 0xBA], [0xD7, 0xBD, 0x96], [0xA0, 0x7E, 0x56],
+                            [0x82, 0x5C, 0x43], [0x60, 0x41, 0x34], [0x3A, 0x31, 0x2A]], float)
 
 EVAL_SETS = {
     "ict_neutral": "ICT heads from the demo generator (neutral, a third with the jaw slightly open), "
@@ -347,15 +355,22 @@ def surrey_face_mask(V: np.ndarray, sfm, L: np.ndarray) -> np.ndarray:
 def paint_face_points(P: np.ndarray, L: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """RGB (float 0-255) of points ``P`` of a face in a frontal model frame (y up, +z front) from
     its 68 landmarks ``L`` (NaN allowed on the jaw and inner mouth corners): skin, brows, lips and
-    lash lines by ``synth.paint_head`` (called on ``P`` + the landmarks), then the eye opening
+    lash lines by ``synth.paint_head`` (called on ``P`` + the landmarks), re-toned to a skin colour
+    drawn along ``MONK_SKIN_TONES``, then the eye opening
     between the lash lines: sclera, iris (radius ``synth.IRIS_RADIUS_MM`` about the opening's
     centre, clipped by the lids), darker limbus, pupil."""
+    tone = float(rng.uniform(0, len(MONK_SKIN_TONES) - 1))
+    k = min(int(tone), len(MONK_SKIN_TONES) - 2)
+    skin_rgb = MONK_SKIN_TONES[k] + (tone - k) * (MONK_SKIN_TONES[k + 1] - MONK_SKIN_TONES[k])
     Lf = L.copy()
     bad = ~np.isfinite(Lf).all(1)
     Lf[bad] = Lf[8] if np.isfinite(Lf[8]).all() else np.nanmean(Lf, axis=0)
     X = np.r_[np.asarray(P, float), Lf]
     head = SimpleNamespace(landmarks68=np.arange(len(P), len(X)), vertex_group=np.zeros(len(X), int))
     col = synth.paint_head(head, X, rng).astype(float)[: len(P)]
+    # Re-tone: paint_head's skin (the median colour, most points are skin) -> the drawn tone; brows,
+    # lips and lash lines keep their ratios to the skin.
+    col *= skin_rgb / np.maximum(np.median(col, axis=0), 1.0)
     iris_rgb = rng.uniform(30, 110) * np.array([1.0, 0.8, 0.6])
     xy = P[:, :2]
     for upper, lower in (([36, 37, 38, 39], [39, 40, 41, 36]), ([42, 43, 44, 45], [45, 46, 47, 42])):
