@@ -413,3 +413,109 @@ def test_ear_point_over_a_hole_keeps_its_fitted_position():
     err_snapped = np.linalg.norm(snapped - truth, axis=1)
     assert err[k] < 3.0 and err[k] < err_snapped[k] - 1.0, (err[k], err_snapped[k])
     assert conf[k] < conf[k + 1]
+
+
+def _dimpled_sheet(pit=(0.0, 0.0), depth=2.0, width=2.5, noise=0.03, seed=0):
+    """A 40 x 40 mm sheet (0.5 mm grid, normal +z, the base frame's face direction) with one
+    Gaussian pit of ``depth`` mm and scanner-like noise."""
+    x = np.arange(-20.0, 20.01, 0.5)
+    X, Y = np.meshgrid(x, x)
+    Z = -depth * np.exp(-((X - pit[0]) ** 2 + (Y - pit[1]) ** 2) / (2 * width ** 2))
+    Z += np.random.default_rng(seed).normal(scale=noise, size=Z.shape)
+    n = len(x)
+    V = np.c_[X.ravel(), Y.ravel(), Z.ravel()]
+    i = np.arange(n - 1)
+    a = (i[:, None] * n + i[None, :]).ravel()
+    F = np.r_[np.c_[a, a + 1, a + n], np.c_[a + 1, a + n + 1, a + n]]
+    return V, F
+
+
+def test_ball_height_is_the_integral_mean_curvature_estimate():
+    """h_r = -H r^2 / 4 on a sphere of radius R (H = 1/R, outward normals): the estimator of
+    ``geometric`` recovers the curvature of a noisy sphere within 10 %."""
+    from pipeline.landmarks.geometric import LocalSurface
+
+    sphere = trimesh.creation.icosphere(subdivisions=6, radius=40.0)
+    V = np.asarray(sphere.vertices) * (1 + np.random.default_rng(1).normal(scale=2e-4, size=(len(sphere.vertices), 1)))
+    surf = LocalSurface(V, sphere.faces)
+    h = surf.ball_height(np.arange(0, len(V), 97), 4.0)
+    # a cap bulges along its normal: h > 0, and |h| = r^2 / (4 R) to second order
+    assert np.all(h > 0)
+    np.testing.assert_allclose(np.median(h), 4.0 ** 2 / (4 * 40.0), rtol=0.1)
+
+
+def test_geometric_refinement_moves_offset_points_onto_the_pit_and_keeps_featureless_ones():
+    """A mouth corner detected 2.5 mm off a surface pit comes back onto it (within 0.6 mm); a
+    point on a featureless stretch of the sheet, where the lowest ball height lies on the
+    search rim, keeps its detection."""
+    from pipeline.landmarks.geometric import GeometricRefiner, LocalSurface
+
+    V, F = _dimpled_sheet(pit=(3.0, -2.0))
+    surf = LocalSurface(V, F)
+    P = np.full((68, 3), np.nan)
+    P[48] = [3.0 + 2.0, -2.0 + 1.5, -0.6]   # 2.5 mm from the pit
+    P[54] = [-14.0, 12.0, 0.0]              # nothing there
+    out = GeometricRefiner(points=(48, 54), scale_mm=3.0, search_mm=4.0, carry=False).refine(surf, P)
+    assert np.linalg.norm(out[48, :2] - [3.0, -2.0]) < 0.6, out[48]
+    np.testing.assert_allclose(out[54], P[54])
+    assert np.isnan(out[0]).all()
+
+
+def test_geometric_refinement_on_a_real_face_returns_to_the_mouth_corner_from_offsets():
+    """On a Surrey Face Model head (shapes from real scans, scanned with noise and Poisson
+    reconstructed; read from ../shared, skipped when absent) the cheilion pit lies within 2 mm
+    of the true mouth corner, and detections offset by 2 mm in four directions come back to it
+    (within 1 mm): a basin of attraction, not a lucky start."""
+    from pipeline.data.sources import DEV_SEED, make_eval_scan, set_available
+    from pipeline.landmarks.geometric import GeometricRefiner, LocalSurface
+
+    if not set_available("surrey"):
+        pytest.skip("Surrey Face Model not in ../shared")
+    s = make_eval_scan("surrey", 0, DEV_SEED)
+    gt = s.ground_truth
+    T = np.linalg.inv(np.asarray(gt["scan_from_base"], float))     # raw -> base frame (mm)
+    to_base = lambda X: np.asarray(X, float) @ T[:3, :3].T + T[:3, 3]  # noqa: E731
+    surf = LocalSurface(to_base(s.mesh.vertices), np.asarray(s.mesh.faces))
+    truth = to_base(gt["landmarks68"])
+    g = GeometricRefiner(points=(48, 54), scale_mm=3.0, search_mm=4.0, carry=False)
+    home = g.refine(surf, truth)
+    assert np.linalg.norm(home[[48, 54]] - truth[[48, 54]], axis=1).max() < 2.0
+    for d in ([2.0, 0, 0], [-2.0, 0, 0], [0, 2.0, 0], [0, -2.0, 0]):
+        start = truth.copy()
+        start[[48, 54]] += d
+        out = g.refine(surf, start)
+        assert np.linalg.norm(out[[48, 54]] - home[[48, 54]], axis=1).max() < 1.0, d
+
+
+def test_cavity_shading_darkens_the_crease():
+    """``cavity_colors``: vertices in a concave pit are darker than on the flat sheet."""
+    from pipeline.landmarks.geometric import cavity_colors
+
+    V, F = _dimpled_sheet(pit=(0.0, 0.0), noise=0.0)
+    col = cavity_colors(V, F, scale_mm=2.5).astype(float)
+    r = np.linalg.norm(V[:, :2], axis=1)
+    assert col[r < 1.0, 0].mean() < 0.5 * col[(r > 10) & (r < 15), 0].mean()
+    assert col.shape == (len(V), 4) and (col[:, 3] == 255).all()
+
+
+def test_model_fit_gate_keeps_detections_where_the_fit_disagrees():
+    """A smiling head (ICT's mouthSmile, outside the fit's span of identity + jawOpen) with exact
+    detections: without the gate the model fit pulls the mouth towards a neutral mouth; with it
+    the mouth keeps its detections (error below half the ungated one), and the points where
+    model and detections agree are averaged as before."""
+    from pipeline.landmarks.landmarker import LandmarkResult, ScanLandmarker
+
+    base = load_base()
+    rng = np.random.default_rng(2)
+    V = base.shape(rng.normal(size=20), {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0}).astype(float)
+    truth = V[base.landmarks68]
+    sim = Similarity(1.0, np.eye(3), np.zeros(3), rms=1.0)
+    head = trimesh.Trimesh(V, base.faces, process=False)
+    err = {}
+    for gate in (0.0, 1.5):
+        out = LandmarkResult(truth.copy(), np.ones(68), np.zeros(68, int), np.zeros((68, 3)), sim)
+        res = ScanLandmarker(model_fit=0.5, fit_gate_mm=gate).model_refine(head, SurfaceSnapper(V, base.faces), out, base)
+        err[gate] = np.linalg.norm(res.landmarks68 - truth, axis=1)
+    mouth = slice(48, 68)
+    assert err[0.0][mouth].mean() > 0.5, err[0.0][mouth].mean()        # the fit disagrees there
+    assert err[1.5][mouth].mean() < 0.5 * err[0.0][mouth].mean(), (err[1.5][mouth].mean(), err[0.0][mouth].mean())

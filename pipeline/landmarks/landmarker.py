@@ -45,10 +45,21 @@ Steps (each timed in ``LandmarkResult.timings``):
    positions depend on the view; they get their own offset and a lower confidence.
    The brows are then averaged with the shape model's prediction from the other inner
    landmarks (``shape_prior``, ``brow_prior`` weight).
-6. **model_fit**: the base model is fitted to the aligned scan (the wrap stage's shape-prior
-   registration) and its landmark vertices are averaged with the detections (``model_fit``
-   weight, ``model_refine``); points no view saw are filled by the model.
-7. **ears**: see ``ears`` and ``ear_icp`` (3D registration of the base ear region, ECC fallback).
+   **Untextured scans** (``cavity`` > 0, issue 12): a second modality renders the scan with
+   curvature (accessibility) shading at ``cavity`` mm (``geometric.cavity_colors``): the eye
+   fissures, lid creases, the lip line, nostrils and alar creases turn dark as in a photograph,
+   where plain Lambert shading of a grey surface hardly shows them; it is calibrated on the base
+   head shaded the same way (cached like the grey calibration) and the two modalities' views
+   share one median.
+6. **geometric** (``geometric`` parameters, issue 12): points the surface itself defines are
+   moved onto their feature within a few mm of the fused detection (``geometric``: the
+   cheilion as the pit of an integral mean-curvature estimate), and the alignment redone.
+7. **model_fit**: the base model is fitted to the aligned scan (the wrap stage's shape-prior
+   registration, with ``fit_expressions``) and its landmark vertices are averaged with the
+   detections (``model_fit`` weight, ``model_refine``); with ``fit_gate_mm`` a point's model
+   weight falls off where model and detection disagree (a scan outside the model's span);
+   points no view saw are filled by the model.
+8. **ears**: see ``ears`` and ``ear_icp`` (3D registration of the base ear region, ECC fallback).
 
 Confidence per point in [0, 1]: from the spread over the kept views (``1 / (1 + (spread/2
 mm)^2)``), times 0.5 for points recovered from background pixels.
@@ -94,6 +105,7 @@ class LandmarkResult:
     ear_images: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
     initial68: np.ndarray | None = None      # single-view landmarks before refinement (baseline)
+    detected68: np.ndarray | None = None     # the landmarks before the model fit (detections alone)
     diagnostics: dict = field(default_factory=dict)  # per-view refinement points (benchmark diagnosis)
 
     @property
@@ -230,7 +242,8 @@ class ScanLandmarker:
                  tta_jitter: int = 0, tta_flip: bool = False, convention: str = "table", convention_table=None,
                  refine_rounds: int = 1, fuse: str = "weighted", eye_front_px: int = 0, keep_images: bool = True,
                  ear_method: str = "icp", ear_baseline: str | None = None, brow_prior: float = 0.5,
-                 model_fit: float = 0.5):
+                 model_fit: float = 0.5, cavity: float = 0.0, cavity_alone: bool = False, geometric=None,
+                 fit_gate_mm: float = 0.0, fit_expressions=None):
         self.n_views = n_views
         self.view_size = view_size
         self.view_upsample = view_upsample
@@ -272,6 +285,17 @@ class ScanLandmarker:
         if not 0.0 <= float(model_fit) <= 1.0:
             raise ValueError(f"model_fit must be in [0, 1], got {model_fit!r}")
         self.model_fit = float(model_fit)    # weight of the fitted model's landmarks (``model_refine``)
+        # Untextured scans: scale (mm) of the curvature-shaded second modality (0: off).
+        self.cavity = float(cavity)
+        self.cavity_alone = bool(cavity_alone)   # the curvature-shaded modality instead of plain grey
+        # ``geometric.GeometricRefiner`` parameters (dict) applied after the fusion, or None.
+        self.geometric = None if geometric is None else dict(geometric)
+        # Model-fit gate (mm, 0: off): a point's model weight falls off with the distance
+        # between the fitted model's landmark and the detection (``model_refine``).
+        self.fit_gate_mm = float(fit_gate_mm)
+        # Expression shapes fitted with the identity (``fit_shape_prior``'s ``expressions``,
+        # weights in [0, 1]; "all": ICT's 53); None: its default (jawOpen only).
+        self.fit_expressions = fit_expressions
 
     def lift(self, res, uv):
         """``backproject.lift_landmarks`` with this estimator's eyelid setting."""
@@ -459,6 +483,11 @@ class ScanLandmarker:
                 out = self.refine(R, mesh, snap_to, out.similarity, base, detail)
             out.initial68 = snap.points
             T["refine"] = time.perf_counter() - t
+            if self.geometric is not None:
+                t = time.perf_counter()
+                out = self.geometric_refine(detail, snap_to, out, base)
+                T["geometric"] = time.perf_counter() - t
+            out.detected68 = out.landmarks68.copy()
             if self.model_fit > 0:
                 t = time.perf_counter()
                 out = self.model_refine(detail, snap_to, out, base)
@@ -506,8 +535,10 @@ class ScanLandmarker:
         seen = np.isfinite(detected).all(axis=1)   # a point no view could lift is not a target
         try:
             surface = ScanSurface(sim.apply(np.asarray(surface_mesh.vertices, float)), np.asarray(surface_mesh.faces))
+            kw = {} if self.fit_expressions is None else {"expressions": self.fit_expressions,
+                                                           "expression_bounds": (0.0, 1.0)}
             fitted, _ = fit_shape_prior(base, surface, detected[seen], landmark_confidence=out.confidence68[seen],
-                                        landmark_index=np.asarray(base.landmarks68)[seen])
+                                        landmark_index=np.asarray(base.landmarks68)[seen], **kw)
         except (ValueError, IndexError, np.linalg.LinAlgError) as exc:
             log.warning("model fit failed (%s); keeping the detections", exc)
             return out
@@ -515,8 +546,16 @@ class ScanLandmarker:
             log.warning("model fit diverged; keeping the detections")
             return out
         model68 = fitted[base.landmarks68]
+        out.diagnostics["model68"] = sim.inverse().apply(model68)   # scan frame (benchmark diagnosis)
+        w = np.full(68, self.model_fit)
+        if self.fit_gate_mm > 0:
+            # Gate: where the fitted model and the detection disagree by much more than their
+            # usual difference, the scan is likely outside the model's span there (a smile,
+            # another face shape) and the detection is kept: Cauchy weight 1 / (1 + (d / g)^2).
+            dis = np.linalg.norm(model68 - np.nan_to_num(detected), axis=1)
+            w = w / (1.0 + (dis / self.fit_gate_mm) ** 2)
         # the model fills what no view saw (its confidence stays the detection's, ~0)
-        blend = np.where(seen[:, None], (1.0 - self.model_fit) * np.nan_to_num(detected) + self.model_fit * model68,
+        blend = np.where(seen[:, None], (1.0 - w[:, None]) * np.nan_to_num(detected) + w[:, None] * model68,
                          model68)
         snap = snap_to(sim.inverse().apply(blend))
         target = base.vertices[base.landmarks68].astype(float)
@@ -526,6 +565,30 @@ class ScanLandmarker:
                  float(np.median(moved)), int((~seen).sum()), sim.rms, sim2.rms)
         out.landmarks68, out.triangles68, out.barycentric68, out.similarity = (
             snap.points, snap.triangles, snap.barycentric, sim2)
+        return out
+
+    def geometric_refine(self, surface_mesh, snap_to, out: LandmarkResult, base) -> LandmarkResult:
+        """The fused detections moved onto the scan's own geometric features
+        (``geometric.GeometricRefiner`` with the ``geometric`` parameters, in the base frame of
+        the landmark similarity), snapped to the scan, and the alignment redone."""
+        from .geometric import GeometricRefiner, LocalSurface
+
+        sim = out.similarity
+        surf = LocalSurface(sim.apply(np.asarray(surface_mesh.vertices, float)), np.asarray(surface_mesh.faces))
+        g = GeometricRefiner(**self.geometric)
+        moved = g.refine(surf, sim.apply(out.landmarks68))
+        snap = snap_to(sim.inverse().apply(moved))
+        ok = snap.valid
+        pts = np.where(ok[:, None], snap.points, out.landmarks68)
+        target = base.vertices[base.landmarks68].astype(float)
+        sim2, _ = robust_umeyama(pts[INNER51], target[INNER51])
+        log.info("geometric: %d points moved (median %.2f mm), inner-51 rms %.2f -> %.2f mm", len(g.info["moved_mm"]),
+                 float(np.median(list(g.info["moved_mm"].values()))) if g.info["moved_mm"] else 0.0, sim.rms, sim2.rms)
+        out.landmarks68 = pts
+        out.triangles68 = np.where(ok, snap.triangles, out.triangles68)
+        out.barycentric68 = np.where(ok[:, None], snap.barycentric, out.barycentric68)
+        out.similarity = sim2
+        out.diagnostics["geometric_moved_mm"] = g.info["moved_mm"]
         return out
 
     def canonical_realign(self, R, sim: Similarity, base, snap_to, target) -> Similarity:
@@ -573,6 +636,18 @@ class ScanLandmarker:
         modes = [("colour" if colors is not None else "grey", 0, colors)]
         if colors is not None and detail is not None and self.both_modalities:
             modes.append(("grey", R.add_mesh(detail, use_color=False), None))
+        if self.cavity and colors is None and detail is not None:
+            # Untextured: the curvature-shaded render (``geometric.cavity_colors``) as a second
+            # modality, calibrated on the base head shaded the same way.
+            import trimesh
+
+            from .geometric import cavity_colors
+
+            shaded = trimesh.Trimesh(detail.vertices, detail.faces, process=False,
+                                     vertex_colors=cavity_colors(detail.vertices, detail.faces, self.cavity))
+            modes.append(("cavity", R.add_mesh(shaded), None))
+            if self.cavity_alone:
+                modes = modes[1:]
         per_mode, stats, scores = [], [], []
         frontal = (None, None)
         for name, key, _ in modes:
@@ -609,6 +684,8 @@ class ScanLandmarker:
         for (name, key, col), Pm in zip(modes, per_mode):
             if not self.calibrate:
                 calib = None
+            elif name == "cavity":
+                calib = self.grey_calibration(R, base, poses_base, mode="cavity")
             elif table is not None and (col is not None or self.convention == "table_all"
                                         or (self.convention == "table" and colors is not None)):
                 # Coloured scans: both modalities from the table (calibrated together with
@@ -650,11 +727,13 @@ class ScanLandmarker:
         return LandmarkResult(snap.points, conf, snap.triangles, snap.barycentric, sim2, refine_scores=scores,
                               frontal_image=frontal[0], frontal_uv=frontal[1], diagnostics=diag)
 
-    def grey_calibration(self, R, base, poses_base) -> np.ndarray | None:
-        """``calibration`` of the grey modality, cached. Grey renders of the base head from the
-        base-frame cameras do not depend on the scan, so the offsets are computed once per
-        process and stored on disk (``calibration_cache``), keyed by everything they depend on."""
-        key = _calibration_key(base, poses_base, R.width, R.height, R.yfov, f"{self.threshold}:{self.detect_scale}:{self.tta_jitter}:{self.tta_flip}:{self.eye_front_px}", R.msaa)
+    def grey_calibration(self, R, base, poses_base, mode: str = "grey") -> np.ndarray | None:
+        """``calibration`` of the grey modality (or, ``mode="cavity"``, of the curvature-shaded
+        one), cached. Such renders of the base head from the base-frame cameras do not depend on
+        the scan, so the offsets are computed once per process and stored on disk
+        (``calibration_cache``), keyed by everything they depend on."""
+        tag = "" if mode == "grey" else f":{mode}{self.cavity}"
+        key = _calibration_key(base, poses_base, R.width, R.height, R.yfov, f"{self.threshold}:{self.detect_scale}:{self.tta_jitter}:{self.tta_flip}:{self.eye_front_px}{tag}", R.msaa)
         if key in _GREY_CALIBRATION:
             return _GREY_CALIBRATION[key]
         path = calibration_cache() / f"grey_calibration_{key}.npz"
@@ -665,7 +744,7 @@ class ScanLandmarker:
         except (OSError, KeyError, ValueError) as exc:  # absent or unreadable: compute it
             if path.exists():
                 log.warning("refine: recomputing the unreadable calibration cache %s (%s)", path, exc)
-            calib = self.calibration(R, base, None, None, None, poses_base)
+            calib = self.calibration(R, base, None, None, None, poses_base, cavity=mode == "cavity")
             try:
                 from ..core.io import save_npz
 
@@ -675,10 +754,11 @@ class ScanLandmarker:
         _GREY_CALIBRATION[key] = calib
         return calib
 
-    def calibration(self, R, base, sim: Similarity, snap_to, colors, poses_base) -> np.ndarray | None:
+    def calibration(self, R, base, sim: Similarity, snap_to, colors, poses_base, cavity: bool = False) -> np.ndarray | None:
         """(68, 3) offsets, base frame: base landmark vertices minus what this pipeline detects
         on the base head wearing the scan's colours (transferred by nearest point through
-        ``sim``). None if the detector finds nothing on the base."""
+        ``sim``), or its own curvature shading (``cavity``). None if the detector finds nothing
+        on the base."""
         import trimesh
 
         from ..core.base_model import load_demo_extras
@@ -693,6 +773,10 @@ class ScanLandmarker:
         if colors is not None:
             _, idx = snap_to.tree.query(sim.inverse().apply(Vb))
             kw["vertex_colors"] = np.c_[colors[idx], np.full(len(Vb), 255)].astype(np.uint8)
+        elif cavity:
+            from .geometric import cavity_colors
+
+            kw["vertex_colors"] = cavity_colors(Vb, Fb, self.cavity)
         head = trimesh.Trimesh(Vb, Fb, process=False, **kw)
         target = base.vertices[base.landmarks68].astype(float)
         offs = []
