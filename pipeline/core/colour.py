@@ -73,8 +73,9 @@ def lookup(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
     h, w = img.shape[:2]
     t = np.asarray(uv, float)
-    mx = ((t[:, 0] % 1.0) * w - 0.5).astype(np.float32)
-    my = ((1.0 - t[:, 1] % 1.0) * h - 0.5).astype(np.float32)
+    t = np.where((t >= 0.0) & (t <= 1.0), t, t % 1.0)   # repeat, but 1.0 is the top/right edge
+    mx = (t[:, 0] * w - 0.5).astype(np.float32)
+    my = ((1.0 - t[:, 1]) * h - 0.5).astype(np.float32)
     n = len(t)
     cols = 4096  # cv2.remap maps are limited to 32767 per side: lay the points out in rows
     rows = max(1, (n + cols - 1) // cols)

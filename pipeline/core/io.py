@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import tempfile
 from pathlib import Path
@@ -115,9 +116,17 @@ def load_npz(path: str | os.PathLike, kind: str, required: str):
 def load_mesh(path: str | os.PathLike, *, process: bool = False, require_faces: bool = True):
     """Load a triangle mesh from OBJ, PLY, STL, OFF or glTF/GLB.
 
-    Multi-object files (scenes) are concatenated into one mesh in world coordinates. Textures
-    and vertex colours are kept (``mesh.visual``). ``process=False`` keeps the file's vertices
-    exactly (no merging), which cleaning needs to count defects.
+    Multi-object files (scenes) are concatenated into one mesh in world coordinates. Vertex
+    colours are kept (``mesh.visual``: PLY uchar or float, OBJ ``v x y z r g b``, glTF
+    ``COLOR_0``). Textures come in one form (``core.colour``): one image and per-wedge UVs in
+    ``metadata["uv"]``/``metadata["faces_uv"]``. A textured OBJ is read by our own reader
+    (``_load_textured_obj``: vertices welded as written, several materials packed into one
+    atlas, MTL map options, spaces and absolute paths; a missing texture is a warning in
+    ``metadata["colour_warnings"]`` naming the file, and the scan loads grey); trimesh's OBJ
+    reader with ``maintain_order`` kept one UV per vertex, which scrambled the colour inside
+    every face on a UV seam, and its MTL parser took map options for part of the file name.
+    ``process=False`` keeps the file's vertices exactly (no merging), which cleaning needs to
+    count defects.
 
     Raises ``MeshError`` naming the file for: a missing or empty file, bytes no reader
     understands, a file with no faces (a point cloud) when ``require_faces``, non-finite
@@ -137,9 +146,16 @@ def load_mesh(path: str | os.PathLike, *, process: bool = False, require_faces: 
         raise MeshError(path, f"unsupported mesh format '{ext}' (expected one of {', '.join(MESH_SUFFIXES)})")
     try:
         textured = _textured_obj(path) if ext == ".obj" else None
+        loaded = None
         if textured is not None:
-            loaded = _load_textured_obj(path, *textured)
-        else:
+            try:
+                loaded = _load_textured_obj(path, *textured)
+            except MeshError as exc:
+                if "no faces" in exc.problem:
+                    raise
+                # an OBJ our reader does not take (mixed corner formats, ...): trimesh's reader
+                logging.getLogger("scan3dmm.io").warning("%s; read without per-wedge UVs", exc)
+        if loaded is None:
             loaded = trimesh.load(str(path), process=process, maintain_order=True, skip_materials=False)
     except MeshError:
         raise
@@ -329,8 +345,6 @@ def _load_textured_obj(path: Path, mtl_paths: list[Path], text: str):
     the UVs, UVs outside [0, 1] repeat per face (or are clamped with ``-clamp on``). A missing
     texture file is a warning (``metadata["colour_warnings"]``, naming the file): its faces
     get the material's flat ``Kd`` colour (grey), and the scan goes on."""
-    import logging
-
     import trimesh
     from PIL import Image
 
@@ -371,12 +385,15 @@ def _load_textured_obj(path: Path, mtl_paths: list[Path], text: str):
         colours = colours * 255.0 if colours.max() <= 1.0 else colours
     V = V[:, :3]
     # faces: fan-triangulate polygons, one corner list per triangle
-    toks, tri_mat = [], []
-    for line, m in zip(f_lines, f_mat):
-        t = line.split()
-        for i in range(1, len(t) - 1):
-            toks += (t[0], t[i], t[i + 1])
-            tri_mat.append(m)
+    toks = " ".join(f_lines).split()
+    tri_mat = f_mat
+    if len(toks) != 3 * len(f_lines):  # polygons among the faces: fan them
+        toks, tri_mat = [], []
+        for line, m in zip(f_lines, f_mat):
+            t = line.split()
+            for i in range(1, len(t) - 1):
+                toks += (t[0], t[i], t[i + 1])
+                tri_mat.append(m)
     if not toks:
         raise MeshError(path, f"has no faces: a point cloud of {len(V)} points, not a surface")
     C = _ints(toks, path)
