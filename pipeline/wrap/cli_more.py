@@ -61,6 +61,11 @@ def cmd_texture(args) -> int:
             st.metrics.update({"scan_coverage": 0.0,
                                "note": "scan has neither a texture nor vertex colours: nothing to bake"})
         st.metrics["has_colour"] = texture is not None
+        from ..core.colour import colour_kind
+
+        st.metrics["colour_source"] = colour_kind(scan) or "none"  # texture / vertex / none
+        if scan.metadata.get("colour_warnings"):  # e.g. a texture file the MTL names is missing
+            st.metrics["colour_warnings"] = list(scan.metadata["colour_warnings"])
         write_text(out / "textured.mtl", mtl_text(texture))
         write_text(out / "textured.obj", obj_with_uv(wrapped.vertices, base.faces, base.uv, base.faces_uv, "textured.mtl"))
         write_bytes(out / "preview.png", encode_png(thumbnail(load_mesh(out / "textured.obj"), size=320)))
