@@ -192,3 +192,26 @@ def test_meshmonk_set(tmp_path):
     from pipeline.data.sources import MESHMONK_DIR
 
     assert (dirs[0] / "scan.obj").read_bytes() == (MESHMONK_DIR / "DemoFace_10K.obj").read_bytes()
+
+
+def test_surrey_absent_is_clear(tmp_path, monkeypatch):
+    with pytest.raises(FileNotFoundError, match=str(tmp_path)):
+        load_surrey(tmp_path)
+    assert not surrey_available(tmp_path)
+    monkeypatch.setenv("SCAN3DMM_SURREY", str(tmp_path))      # the override is read at call time
+    assert not surrey_available() and not set_available("surrey_painted")
+    with pytest.raises(FileNotFoundError, match="Surrey Face Model not found"):
+        load_surrey()
+
+
+@needs_surrey
+def test_blendshape_archive_errors_name_the_file(tmp_path):
+    from pipeline.data.surrey import BLENDSHAPE_FILE, SURREY_DIR, read_blendshapes
+
+    data = (SURREY_DIR / BLENDSHAPE_FILE).read_bytes()
+    bad = tmp_path / "cut.bin"
+    bad.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="cut.bin"):
+        read_blendshapes(bad, 3448)
+    with pytest.raises(ValueError, match="expected 3000x1"):
+        read_blendshapes(SURREY_DIR / BLENDSHAPE_FILE, 1000)
