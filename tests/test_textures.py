@@ -346,3 +346,45 @@ def test_missing_texture_landmark_record_says_grey(cleaned):
     assert rec["modality"] == "grey" and rec["has_colour"] is False and rec["colour_source"] == "none"
     rec = colour.colour_record(load_mesh(cleaned["meshlab"][1] / "clean.obj"))
     assert rec["modality"] == "colour" and rec["colour_source"] == "texture"
+
+
+def test_atlas_pages_keep_their_texels():
+    """``pack_atlas``: a UV on page k, moved by its transform, reads the same colour in the atlas."""
+    rng = np.random.default_rng(3)
+    pages = [rng.integers(0, 256, (64, 96, 3), dtype=np.uint8), rng.integers(0, 256, (128, 32, 3), dtype=np.uint8)]
+    atlas, tfs = colour.pack_atlas(pages)
+    assert atlas.shape[0] * atlas.shape[1] >= sum(p.shape[0] * p.shape[1] for p in pages)
+    for page, (scale, offset) in zip(pages, tfs):
+        h, w = page.shape[:2]
+        ij = np.c_[rng.integers(0, w, 200), rng.integers(0, h, 200)]
+        uv = np.c_[(ij[:, 0] + 0.5) / w, 1.0 - (ij[:, 1] + 0.5) / h]     # texel centres
+        np.testing.assert_allclose(colour.lookup(atlas, uv * scale + offset), page[ij[:, 1], ij[:, 0]], atol=1e-3)
+
+
+def test_lookup_edges_and_repeat():
+    img = np.zeros((8, 8, 3), np.uint8)
+    img[0] = 200          # top row: v = 1
+    img[-1] = 50          # bottom row: v = 0
+    got = colour.lookup(img, np.array([[0.5, 1.0], [0.5, 0.0], [0.5, 1.0 + 1 / 16], [0.5, -1 / 16]]))
+    np.testing.assert_allclose(got[:, 0], [200, 50, 50, 200])   # 1.0 is the top edge; outside repeats
+
+
+def test_texture_render_any_width(cleaned):
+    """A texture whose RGB rows are not a multiple of 4 bytes wide (OpenGL's unpack alignment)
+    renders as the same texture does at an aligned width."""
+    import cv2
+    from PIL import Image
+
+    from pipeline.core.render import MeshRenderer, look_at
+
+    m = load_mesh(cleaned["meshlab"][1] / "clean.obj")
+    c, r = m.vertices.mean(0), float(np.linalg.norm(m.extents))
+    pose = look_at(c + np.array([0.0, 0.0, 1.2 * r]), c)
+    out = []
+    for w in (1024, 1001):
+        mm = m.copy()
+        img = cv2.resize(colour.texture_image(m), (w, 1024), interpolation=cv2.INTER_AREA)
+        mm.visual.material.image = Image.fromarray(img)
+        with MeshRenderer(mm, 128, 128) as R:
+            out.append(R.render(pose).color.astype(float))
+    assert np.abs(out[0] - out[1]).mean() < 2.0

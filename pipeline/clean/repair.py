@@ -273,7 +273,8 @@ def meshset_from(raw):
     cm.add_face_custom_scalar_attribute(np.arange(1, cm.face_number() + 1, dtype=float), "scan3dmm_birth")
     # pymeshlab meshes made from arrays always carry (white) vertex colours: the kind says
     # whether the scan had any
-    return ms, {"image": image, "format": raw.metadata.get("texture_format"), "kind": kind}
+    return ms, {"image": image, "format": raw.metadata.get("texture_format"), "kind": kind,
+                "file": raw.metadata.get("texture_source_file")}
 
 
 def _texture_new_faces(ms) -> int:
@@ -338,6 +339,8 @@ def mesh_of(ms, colour: dict | None = None):
         tm = trimesh.Trimesh(V, F, process=False, visual=trimesh.visual.TextureVisuals(
             uv=per_vertex, image=Image.fromarray(colour["image"])))
         tm.metadata.update({"uv": uv, "faces_uv": fuv, "texture_format": colour.get("format") or "PNG"})
+        if colour.get("file"):
+            tm.metadata["texture_source_file"] = colour["file"]
         return tm
     kw = {}
     if colour.get("kind") == "vertex" and m.has_vertex_color():

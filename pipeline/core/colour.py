@@ -39,19 +39,25 @@ def wedge_uv(mesh) -> tuple[np.ndarray, np.ndarray] | None:
     return None
 
 
-def texture_image(mesh) -> np.ndarray | None:
-    """The texture as an (H, W, 3) uint8 array (SimpleMaterial ``image`` or PBR
-    ``baseColorTexture``), None when the mesh has none."""
+def _image(mesh):
+    """The texture image object (PIL or array), or None; no pixel conversion."""
     vis = getattr(mesh, "visual", None)
     if vis is None or vis.kind != "texture":
         return None
     mat = getattr(vis, "material", None)
     img = getattr(mat, "image", None)
-    if img is None:
-        img = getattr(mat, "baseColorTexture", None)
+    return img if img is not None else getattr(mat, "baseColorTexture", None)
+
+
+def texture_image(mesh) -> np.ndarray | None:
+    """The texture as an (H, W, 3) uint8 array (SimpleMaterial ``image`` or PBR
+    ``baseColorTexture``), None when the mesh has none."""
+    img = _image(mesh)
     if img is None:
         return None
-    return np.ascontiguousarray(np.asarray(img.convert("RGB") if hasattr(img, "convert") else img)[..., :3])
+    if hasattr(img, "mode") and img.mode != "RGB":
+        img = img.convert("RGB")
+    return np.ascontiguousarray(np.asarray(img)[..., :3])
 
 
 def colour_kind(mesh) -> str | None:
@@ -61,7 +67,7 @@ def colour_kind(mesh) -> str | None:
         return None
     if vis.kind == "vertex":
         return "vertex"
-    if texture_image(mesh) is not None and wedge_uv(mesh) is not None:
+    if _image(mesh) is not None and wedge_uv(mesh) is not None:
         return "texture"
     return None
 
@@ -141,8 +147,9 @@ def split_for_rendering(mesh):
     key = pairs[:, 0] * (len(uv) + 1) + pairs[:, 1]
     _, first, inv = np.unique(key, return_index=True, return_inverse=True)
     vi, ti = pairs[first, 0], pairs[first, 1]
-    mat = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(texture_image(mesh)),
-                                                 diffuse=[255, 255, 255, 255])
+    img = _image(mesh)
+    img = img if hasattr(img, "mode") else Image.fromarray(texture_image(mesh))
+    mat = trimesh.visual.material.SimpleMaterial(image=img, diffuse=[255, 255, 255, 255])
     vis = trimesh.visual.TextureVisuals(uv=uv[ti], material=mat)
     return trimesh.Trimesh(np.asarray(mesh.vertices)[vi], inv.reshape(-1, 3), visual=vis, process=False)
 

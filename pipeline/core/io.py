@@ -444,9 +444,11 @@ def _load_textured_obj(path: Path, mtl_paths: list[Path], text: str):
                                   if colours is not None else {}))
         mesh.metadata["colour_warnings"] = warnings
         return mesh
+    source_file = None
     if len(pages) == 1 and not opts_of.get(tri_mat[0]):
         atlas, uv, fuv = pages[0], VT, FT
         fmt = _image_format(files[0])
+        source_file = files[0]  # the image is the file's: a writer may copy its bytes
     else:
         atlas, tfs = pack_atlas(pages)
         W = VT[FT].copy()                                # (F, 3, 2) wedge UVs
@@ -477,6 +479,8 @@ def _load_textured_obj(path: Path, mtl_paths: list[Path], text: str):
     mesh = trimesh.Trimesh(V, F, visual=vis, process=False)
     mesh.metadata.update({"uv": uv, "faces_uv": fuv, "texture_files": files, "texture_format": fmt,
                           "colour_warnings": warnings})
+    if source_file is not None:
+        mesh.metadata["texture_source_file"] = source_file
     return mesh
 
 
@@ -524,12 +528,24 @@ def _save_textured_obj(mesh, path: Path) -> Path:
     img = texture_image(mesh)
     jpeg = str(mesh.metadata.get("texture_format", "PNG")).upper() in ("JPEG", "JPG")
     tex_name = f"{path.stem}.{'jpg' if jpeg else 'png'}"
-    ok, data = cv2.imencode(".jpg" if jpeg else ".png", np.ascontiguousarray(img[..., ::-1]),
-                            [cv2.IMWRITE_JPEG_QUALITY, 95] if jpeg else [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:
-        raise MeshError(path, "cannot encode the texture image")
+    src = mesh.metadata.get("texture_source_file")
+    data = None
+    if src and Path(src).is_file() and _image_format(src) == ("JPEG" if jpeg else "PNG"):
+        # the image is still the file it was read from: copy its bytes (no re-encoding loss,
+        # and an 8k PNG takes seconds to encode)
+        from PIL import Image
+
+        with Image.open(src) as im:
+            if im.size == (img.shape[1], img.shape[0]):
+                data = Path(src).read_bytes()
+    if data is None:
+        ok, enc = cv2.imencode(".jpg" if jpeg else ".png", np.ascontiguousarray(img[..., ::-1]),
+                               [cv2.IMWRITE_JPEG_QUALITY, 95] if jpeg else [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            raise MeshError(path, "cannot encode the texture image")
+        data = enc.tobytes()
     mtl_name = f"{path.stem}.mtl"
-    write_bytes(path.parent / tex_name, data.tobytes())
+    write_bytes(path.parent / tex_name, data)
     write_text(path.parent / mtl_name, "# scan3dmm\nnewmtl material_0\nKa 1.000000 1.000000 1.000000\n"
                "Kd 1.000000 1.000000 1.000000\nKs 0.000000 0.000000 0.000000\nd 1.0\nillum 1\n"
                f"map_Kd {tex_name}\n")

@@ -160,6 +160,13 @@ def has_color(mesh) -> bool:
     return colour_kind(mesh) is not None
 
 
+MAX_RENDER_TEXTURE = 4096
+_c = np.arange(256) / 255.0
+# sRGB encoding as a 256-entry table (uint8 -> uint8): enc(c) = 12.92 c or 1.055 c^(1/2.4) - 0.055
+_SRGB_ENCODE = np.clip(np.round(255.0 * np.where(_c <= 0.0031308, 12.92 * _c, 1.055 * _c ** (1.0 / 2.4) - 0.055)),
+                       0, 255).astype(np.uint8)
+
+
 def _pyrender_mesh(mesh, use_color: bool, smooth: bool):
     import pyrender
     import trimesh
@@ -176,10 +183,22 @@ def _pyrender_mesh(mesh, use_color: bool, smooth: bool):
         # within 4 grey levels of the same vertex colour), so a texture is shaded the way the
         # detectors and the landmark calibration know from vertex colours; opaque (a scan's
         # MTL ``d``/``Tr`` lines are not transparency).
+        # Renders are at most a few hundred pixels across the face: textures above
+        # MAX_RENDER_TEXTURE px are area-averaged down before upload.
+        import cv2
+
+        from .colour import texture_image
+
         tm = split_for_rendering(mesh)
-        c = np.asarray(tm.visual.material.image.convert("RGB"), float) / 255.0
-        enc = np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1.0 / 2.4) - 0.055)
-        tex = pyrender.Texture(source=np.clip(np.round(enc * 255.0), 0, 255).astype(np.uint8), source_channels="RGB")
+        img = texture_image(mesh)
+        # Rows must also be a multiple of 4 bytes (OpenGL's default unpack alignment; an RGB
+        # row of another width is read skewed): the width is resampled to a multiple of 4.
+        h, w = img.shape[:2]
+        f = min(1.0, MAX_RENDER_TEXTURE / max(h, w))
+        w4, h4 = max(4, int(round(w * f / 4.0)) * 4), max(1, int(round(h * f)))
+        if (w4, h4) != (w, h):
+            img = cv2.resize(img, (w4, h4), interpolation=cv2.INTER_AREA)
+        tex = pyrender.Texture(source=np.ascontiguousarray(_SRGB_ENCODE[img]), source_channels="RGB")
         mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[0.93, 0.93, 0.93, 1.0], baseColorTexture=tex,
                                                  metallicFactor=0.2, roughnessFactor=0.8, alphaMode="OPAQUE")
         prim = pyrender.Primitive(positions=np.asarray(tm.vertices, np.float32),
