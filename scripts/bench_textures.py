@@ -19,6 +19,12 @@ per-vertex colours, the default before) and ``texture`` (the detail render copy 
 mesh). ``--model-fit 0`` by default: the detections themselves are what is compared.
 Settings are chosen on ``--seed dev`` (dataset seed 7), reported on the report seed (11).
 Writes ``reports/bench/textures.json`` and ``.md`` (dev: ``textures_dev.*``).
+
+Result (3 heads each, model fit off): dev 1.42 (vertex) vs 1.37 mm (texture), report 1.89 vs
+1.95 mm, texture renders ~20% slower: no consistent gain on these textures (the demo paint is
+smooth, so a 10k-vertex sampling keeps what dlib uses), and the landmark stage keeps rendering
+per-vertex colour copies. ``core.render`` renders a texture with the same shading as vertex
+colours, so the comparison is of resolution only; rerun it on photographic textures.
 """
 from __future__ import annotations
 
