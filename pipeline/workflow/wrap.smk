@@ -1,14 +1,16 @@
 # Rules of the wrap stage (owned by that stage's developer).
 #   wrap       : base head non-rigidly registered onto the aligned scan -> {OUT}/wrap/{scan}/
 #   texture    : scan colour baked into the base UV layout (PNG + MTL)  -> {OUT}/texture/{scan}/
-#   stabilize  : open mouths closed (Laplacian surface editing)         -> {OUT}/stabilize/{scan}/
+#   stabilize  : expression removed, open mouths closed (Laplacian)    -> {OUT}/stabilize/{scan}/
 #   wrap_report: heat maps, mouth before/after, textures (+ ground-truth error on demo data)
 # Failures are recorded (ok: false) and the build goes on.
 import json as _json
 
 WRAP_CFG = config.get("wrap", {})
 _WRAP_PARAMS = {k: WRAP_CFG[k] for k in ("prior_modes", "prior_landmark_weight", "prior_landmark_iterations", "prior_fit_pose",
-                                         "prior_robust_mm", "stiffness", "landmark_weight", "max_distance_mm", "max_iter")
+                                         "prior_robust_mm", "prior_expressions", "prior_expression_bounds",
+                                         "prior_expression_prior", "prior_expression_l1", "stiffness",
+                                         "landmark_weight", "max_distance_mm", "max_iter")
                 if k in WRAP_CFG}
 
 
@@ -49,7 +51,8 @@ rule stabilize:
         os.path.join(OUT, "stabilize", "{scan}", "status.json"),
     params:
         out=lambda wc: os.path.join(OUT, "stabilize", wc.scan),
-        sp=_json.dumps(_json.dumps({"open_threshold_mm": WRAP_CFG.get("open_threshold_mm", 2.0)})),
+        sp=_json.dumps(_json.dumps({"open_threshold_mm": WRAP_CFG.get("open_threshold_mm", 2.0),
+                                    "neutralize": WRAP_CFG.get("neutralize", True)})),
     log:
         os.path.join(LOGS, "stabilize", "{scan}.log"),
     shell:

@@ -15,11 +15,13 @@ Gauss-Newton step linearised in (w, e, log s, rotation vector, t):
   jawOpen alone, unbounded): a smile or a grimace is not in the identity span, and without its
   blendshapes the identity modes bend the whole face to imitate it (1.2-1.7 mm mean error on
   smiling ICT heads vs 0.15-0.24 mm with them). Their weights are box-constrained to [0, 1] as
-  ARKit weights are (``expression_bounds``): unbounded, opposite pairs (eyeLookIn/eyeLookOut,
-  mouthLeft/mouthRight) take large cancelling weights that imitate identity, and a negative
-  smile is no expression a face can make. Each Gauss-Newton step is then a bounded QP solved
-  exactly (``_bounded_step``) rather than clamped, so the other weights re-balance against a
-  weight held at its bound.
+  ARKit weights are (``expression_bounds``): a negative smile is no expression a face can make,
+  and the stabilizer removes exactly these weights, so they must mean what the blendshapes mean.
+  Each Gauss-Newton step is then a bounded QP solved exactly (``_bounded_step``) rather than
+  clamped, so the other weights re-balance against a weight held at its bound. A lasso
+  (``expression_l1``) keeps out-of-span differences from being imitated: without it, on ICT heads
+  with smooth bumps added, eyeLookIn + eyeLookOut and brow weights went to ~1 together and the
+  face error rose from 0.75 to 0.99 mm (dev seed 1201).
 
 * Dense rows are point-to-plane (n_i the scan normal at the closest point u_i) with the
   rejections of ``correspondence`` (scan boundary, normals > 90 degrees apart, too far) and a

@@ -8,6 +8,12 @@ NICP level. The prior is then fitted, with a similarity pose, to dense robust po
 correspondences (iterated, normal/boundary rejection, Geman-McClure weights; ``prior``), and the
 fine NICP level follows the dense term alone.
 
+Expressions (issue 12): the prior fits ICT's 53 expression blendshapes with the identity modes,
+weights box-constrained to [0, 1] with a small ridge and a lasso (``prior.fit_shape_prior``), so a
+smiling or grimacing scan starts NICP from a face with its expression instead of an identity bent
+to imitate it; the weights are recorded (``WrapResult.prior``, ``metrics["expressions"]``,
+``wrap.npz``) and the stabilizer removes them.
+
 ``Wrapper`` holds the settings and the template's factorizations (so a process wrapping many
 scans factorizes once); ``Wrapper.wrap(mesh, landmarks)`` returns a ``WrapResult``.
 """
@@ -46,13 +52,21 @@ DEFAULTS = {
     "prior_expressions": "all",
     "prior_expression_bounds": [0.0, 1.0],
     "prior_expression_prior": 0.1,
-    "prior_expression_l1": 0.0,    # lasso lambda_1 sum e_k on the (non-negative) weights
-    # Two stiffness levels after the prior (a third, alpha 3, measured 0.87 vs 0.90 mm out of
-    # span and 0.31 vs 0.30 mm with detected landmarks, for one more factorization per process).
-    # Landmarks only at the coarse level: the fine level follows the dense term alone.
-    "stiffness": [10.0, 1.0],
-    "landmark_weight": [3.0, 0.0],
-    "max_distance_mm": [10.0, 3.0],
+    # Lasso lambda_1 sum e_k on the (non-negative) weights. Dev seed 1201, GT landmarks, face mean
+    # (0 / 10 / 30): ICT expression 0.200 / 0.177 / 0.212 mm, neutral 0.211 / 0.181 / 0.175,
+    # neutral + bumps 0.99 / 0.75 / 0.77 (without it, eyeLookIn + eyeLookOut and brow weights
+    # near 1 imitate the bumps).
+    "prior_expression_l1": 10.0,
+    # Four stiffness levels after the prior, down to alpha 0.3 (issue 12: alpha 1 stopped too
+    # stiff for heads outside the ICT span). Dev seed 1201, GT landmarks, [10, 1] -> [10, 3, 1, 0.3]:
+    # Surrey heads surface error 0.170 -> 0.093 mm mean (p95 0.41 -> 0.14), scan-to-wrap p95
+    # 0.48 -> 0.21; real MeshMonk face scan-to-wrap p95 1.10 -> 0.49, surface 0.93 -> 0.60;
+    # ICT + bumps 0.75 -> 0.73; in-span ICT heads pay 0.18 -> 0.22 mm (p95 0.43 -> 0.59: a
+    # softer last level lets vertices slide along the surface). Landmarks only at the coarse
+    # level: the finer levels follow the dense term alone.
+    "stiffness": [10.0, 3.0, 1.0, 0.3],
+    "landmark_weight": [3.0, 0.0, 0.0, 0.0],
+    "max_distance_mm": [10.0, 5.0, 3.0, 3.0],
     "max_iter": 5,
     "max_angle_deg": 90.0,
     "boundary_rings": 1,
@@ -74,6 +88,20 @@ NICP_ALONE = {
 }
 
 
+def face_core_mask(base) -> np.ndarray:
+    """Base vertices of the face proper: the face group inside the box of the iBUG landmarks
+    (jaw-contour width + 5 mm, chin - 10 mm up to the brows + 30 mm for the forehead, in front of
+    the jaw contour's back end - 5 mm). A face-only
+    scan (MeshMonk, Surrey) covers this region but not the head, neck or ears of the template."""
+    V = base.vertices.astype(float)
+    L = V[base.landmarks68]
+    x0, x1 = L[:17, 0].min() - 5.0, L[:17, 0].max() + 5.0
+    y0, y1 = L[8, 1] - 10.0, L[17:27, 1].max() + 30.0
+    z0 = L[:17, 2].min() - 5.0  # in front of the ears
+    return (base.face_mask & (V[:, 0] >= x0) & (V[:, 0] <= x1) & (V[:, 1] >= y0) & (V[:, 1] <= y1)
+            & (V[:, 2] >= z0))
+
+
 @dataclass
 class WrapResult:
     vertices: np.ndarray       # base topology, base frame, mm
@@ -92,6 +120,7 @@ class Wrapper:
         defaults = {**DEFAULTS, **NICP_ALONE} if params.get("prior_modes", DEFAULTS["prior_modes"]) == 0 else DEFAULTS
         self.params = {**defaults, **params}
         self.base = load_base()
+        self.face_core = face_core_mask(self.base)
 
     def landmark_index(self, with_ears: bool) -> tuple[np.ndarray, np.ndarray]:
         b, p = self.base, self.params
@@ -146,6 +175,7 @@ class Wrapper:
             "seconds_prior": round(t_prior, 3), "seconds_nicp": round(res.seconds - res.setup_seconds, 3),
             "seconds_factorize": round(res.setup_seconds, 3),
             "matched_fraction": float(res.valid.mean()),
+            "matched_fraction_face": float(res.valid[self.face_core].mean()),
             "distance_median_mm": float(np.median(d[res.valid])) if res.valid.any() else float("nan"),
             "distance_p95_mm": float(np.percentile(d[res.valid], 95)) if res.valid.any() else float("nan"),
             "landmark_error_mean_mm": float(np.average(lm_err, weights=np.maximum(conf, 1e-9))),
@@ -159,9 +189,11 @@ class Wrapper:
             "prior_rotation_deg": float(coef["rotation_deg"]) if "rotation_deg" in coef else None,
             "iterations": len(res.iterations), "with_ears": bool(with_ears),
         }
-        if metrics["matched_fraction"] < 0.5:
+        # A face-only scan leaves the template's head and neck unmatched: judge the face proper.
+        if metrics["matched_fraction_face"] < 0.5:
             from ..core.status import StageError
 
-            raise StageError(f"wrap matched only {100 * metrics['matched_fraction']:.0f}% of the template to the scan "
+            raise StageError(f"wrap matched only {100 * metrics['matched_fraction_face']:.0f}% of the template's face "
+                             f"({100 * metrics['matched_fraction']:.0f}% of all of it) to the scan "
                              "(landmarks or alignment wrong?)")
         return WrapResult(res.vertices, d, res.valid, coef, metrics)
