@@ -388,3 +388,18 @@ def test_texture_render_any_width(cleaned):
         with MeshRenderer(mm, 128, 128) as R:
             out.append(R.render(pose).color.astype(float))
     assert np.abs(out[0] - out[1]).mean() < 2.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("form", ["blender_abs", "meshlab", "trimesh_obj", "glb_texture", "glb_color0",
+                                  "ply_ascii_float", "blender_missing"])
+def test_landmark_record_says_colour(form, cleaned, tmp_path):
+    """The landmark stage on each cleaned form records the modality it rendered: colour for
+    every coloured form, grey for the OBJ whose texture file is missing."""
+    from pipeline.landmarks.cli import landmarks_one
+
+    st = landmarks_one(str(cleaned[form][1]), str(tmp_path / form), ears=False)
+    assert st.ok, st.reason
+    want = "grey" if form == "blender_missing" else "colour"
+    assert st.metrics["modality"] == want and st.metrics["has_colour"] == (want == "colour")
+    assert st.metrics["inner51_rms_mm"] < 5.0
