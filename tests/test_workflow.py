@@ -67,6 +67,9 @@ def test_config_is_validated(tmp_path):
     assert "n_scans" in (r.stdout + r.stderr)
 
 
+_BUILT: dict = {}   # the folder build of test_builds_of_any_size, reused as the uninterrupted reference
+
+
 def _records(out: Path, pattern: str) -> dict:
     return {p.parent.name if p.parent.name != "export" else p.parent.parent.name + "/export":
             json.loads(p.read_text()) for p in sorted(out.glob(pattern))}
@@ -116,3 +119,89 @@ def test_builds_of_any_size(tmp_path):
     assert sorted(p.name for p in (ROOT / "models").iterdir()) == repo_models   # nothing written into the repo
     html = (out / "index.html").read_text()
     assert "measure/all/report.html" in html and "model/all/report.html" in html
+    _BUILT["folder"] = (out, folder)
+
+
+def _build_cmd(config: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "snakemake", "--snakefile", str(ROOT / "Snakefile"), "--directory", str(ROOT),
+            "--cores", "2", "--keep-going", "--configfile", str(config), *extra]
+
+
+def _run_and_kill(config: Path, log_file: Path, done_file: Path, timeout: float = 900) -> bool:
+    """Start a build and ``kill -9`` its whole process group (Snakemake and the running job) once
+    ``log_file`` exists (the job has started) while ``done_file`` does not; True if it was killed."""
+    import os
+    import signal
+    import time
+
+    p = subprocess.Popen(_build_cmd(config, "--rerun-incomplete"), stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL, cwd=ROOT, start_new_session=True)
+    t0 = time.perf_counter()
+    while p.poll() is None and time.perf_counter() - t0 < timeout:
+        if log_file.exists() and not done_file.exists():
+            time.sleep(0.5)   # into the job, not at its first byte
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+            return True
+        time.sleep(0.05)
+    p.wait()
+    return False
+
+
+def _numbers(out: Path) -> dict:
+    """The numeric content of a build: landmarks, wrapped vertices, the model's arrays."""
+    import numpy as np
+
+    from pipeline.core.io import load_mesh
+
+    got = {}
+    for s in ("s000", "s001", "s002"):
+        lm = json.loads((out / "landmarks" / s / "landmarks.json").read_text())
+        got[f"landmarks/{s}"] = {k: lm[k] for k in ("ibug68", "similarity", "raw_to_base", "ears")}
+        got[f"wrap/{s}"] = np.asarray(load_mesh(out / "wrap" / s / "wrapped.obj").vertices)
+        got[f"stabilize/{s}"] = np.asarray(load_mesh(out / "stabilize" / s / "stabilized.obj").vertices)
+    with np.load(out / "models" / "all" / "model.npz") as d:
+        got.update({f"model/{k}": d[k] for k in d.files})
+    return got
+
+
+@pytest.mark.slow
+def test_interrupted_build_resumes_to_the_same_result(tmp_path):
+    """kill -9 during a scan job, during a report and during the model build; after --unlock the
+    rerun rebuilds what is missing and the result equals the uninterrupted build's."""
+    import numpy as np
+
+    if "folder" not in _BUILT:
+        pytest.skip("needs the uninterrupted folder build of test_builds_of_any_size (run the module)")
+    ref_out, folder = _BUILT["folder"]
+    out = tmp_path / "out"
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"out: {out}\ninput:\n  folder: {folder}\n")
+    kills = [(out / "logs" / "landmarks" / "s001.log", out / "landmarks" / "s001" / "status.json"),
+             (out / "logs" / "wrap_report.log", out / "reports" / "wrap.html"),
+             (out / "logs" / "build_model" / "all.log", out / "model" / "all" / "status.json")]
+    killed = []
+    for log_file, done in kills:
+        killed.append(_run_and_kill(cfg, log_file, done))
+        if killed[-1]:
+            # the killed job's record is absent: the QA table says "missing", never ok
+            r = subprocess.run(_build_cmd(cfg, "--unlock"), capture_output=True, text=True, cwd=ROOT, timeout=300)
+            assert r.returncode == 0, r.stderr[-2000:]
+    assert all(killed), f"kill points reached: {killed}"
+    r = subprocess.run(_build_cmd(cfg, "--rerun-incomplete"), capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    # a second run finds nothing left to do
+    r2 = subprocess.run(_build_cmd(cfg, "-n"), capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert "Nothing to be done" in r2.stdout + r2.stderr, (r2.stdout + r2.stderr)[-2000:]
+    import pandas as pd
+
+    qa = pd.read_csv(out / "qa.csv")
+    assert len(qa) == 3 and qa["ok"].all(), qa.to_dict("records")
+    a, b = _numbers(ref_out), _numbers(out)
+    assert a.keys() == b.keys()
+    for k in a:
+        if isinstance(a[k], np.ndarray):
+            nan = a[k].dtype.kind in "fc"   # e.g. validation curves: NaN without validation heads
+            assert a[k].shape == b[k].shape and np.array_equal(a[k], b[k], equal_nan=nan), k
+        else:
+            assert a[k] == b[k], k
