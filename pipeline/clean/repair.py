@@ -13,7 +13,10 @@ scan terms (mm), the neck-opening rule and the counting:
    loop (the neck opening of a head scan) always stays open;
 7. faces oriented coherently, outward (most normals point away from the centroid).
 
-Vertex colours and wedge texture coordinates (and the texture file) survive every step.
+The scan is read once by ``core.io.load_mesh`` and handed to pymeshlab as arrays (``meshset_from``):
+vertex colours and per-wedge texture coordinates survive every step (the filters carry them);
+faces the repair creates get texture coordinates from their corners (``_texture_new_faces``);
+the texture image itself (one atlas) travels beside the MeshSet and is written with the OBJ.
 """
 from __future__ import annotations
 
@@ -34,6 +37,7 @@ class CleanParams:
     max_hole_mm: float = 60.0            # close boundary loops shorter than this (perimeter)
     min_component_fraction: float = 0.1  # components smaller than this x the largest are junk
     unit: str | None = None              # force a unit (mm, cm, dm, m) instead of detecting it
+    multiple_heads: str = "fail"         # several head-sized components: "fail" or keep the "largest" (heads.py)
 
 
 def _arrays(ms):
@@ -212,6 +216,9 @@ def clean_scan(path: str, params: CleanParams | None = None):
         if not closed and topo["non_two_manifold_edges"] == 0 and topo["non_two_manifold_vertices"] == 0:
             break
     V, F = _arrays(ms)
+    head_warning = _several_heads(ms, V, F, path, params.multiple_heads)
+    if head_warning:
+        V, F = _arrays(ms)
     if _mostly_inward(V, F):
         ms.meshing_invert_face_orientation(forceflip=True)
         V, F = _arrays(ms)
@@ -224,12 +231,35 @@ def clean_scan(path: str, params: CleanParams | None = None):
             "has_color": colour["kind"] == "vertex",
             "has_texture": colour["image"] is not None,
             "colour": colour["kind"] or "none",
-            "warnings": list(raw.metadata.get("colour_warnings", []))}
+            "warnings": list(raw.metadata.get("colour_warnings", [])) + ([head_warning] if head_warning else [])}
     if colour["image"] is not None:
         info["texture_size"] = list(colour["image"].shape[1::-1])
         info["texture_files"] = list(raw.metadata.get("texture_files", []))
         info["filled_faces_textured"] = _texture_new_faces(ms)
     return ms, info, colour
+
+
+def _several_heads(ms, V, F, path, policy: str) -> str | None:
+    """Apply the several-heads policy (``heads.py``) to the repaired mesh: raise naming the file,
+    or keep the largest head and return the warning for the record (None: one head)."""
+    from ..core.io import MeshError
+    from .heads import MULTIPLE_HEADS, head_components
+
+    if policy not in MULTIPLE_HEADS:
+        raise ValueError(f"multiple_heads must be one of {', '.join(MULTIPLE_HEADS)}, got {policy!r}")
+    heads = head_components(V, F)
+    if heads.n_heads < 2:
+        return None
+    what = f"{heads.n_heads} head-sized surfaces in one file ({heads.describe()})"
+    if policy == "fail":
+        raise MeshError(path, f"{what}; one scan file must hold one head (clean --multiple-heads largest "
+                              "keeps the largest)")
+    drop = np.setdiff1d(np.arange(len(F)), heads.faces[0])
+    _remove_faces(ms, drop)
+    ms.meshing_remove_unreferenced_vertices()
+    msg = f"{what}: kept the largest, dropped {heads.n_heads - 1}"
+    log.warning("%s: %s", path, msg)
+    return msg
 
 
 def meshset_from(raw):
