@@ -167,3 +167,42 @@ def test_qa_summary_lists_group_records(tmp_path):
     assert "Models and measurement bindings" in html and "only 2 usable heads" in html
     assert json.loads((out / "model" / "female" / "status.json").read_text())["scan"] == "female"
     assert pd.read_csv(out / "qa.csv")["scan"].tolist() == ["s0"]
+
+
+def _two_heads(tmp_path, base, offset_mm=300.0, scale_second=1.0):
+    import numpy as np
+    import trimesh
+
+    from pipeline.core.io import save_mesh
+
+    V = base.vertices.astype(float)
+    c = V.mean(0)
+    V2 = (V - c) * scale_second + c + [offset_mm, 0, 0]
+    path = tmp_path / "two heads.ply"
+    save_mesh(trimesh.Trimesh(np.r_[V, V2], np.r_[base.faces, base.faces + len(V)], process=False), path)
+    return path
+
+
+def test_two_heads_in_one_file_fail_by_default(tmp_path, base, capsys):
+    path = _two_heads(tmp_path, base)
+    out = tmp_path / "clean"
+    assert main(["clean", str(path), "--out", str(out), "--record-failure", "-q"]) == 0
+    st = read_json(out / "status.json")
+    assert not st["ok"] and "two heads.ply" in st["reason"] and "2 head-sized surfaces" in st["reason"]
+    assert "--multiple-heads largest" in st["reason"]
+
+
+def test_two_heads_keep_the_largest_with_a_warning(tmp_path, base):
+    import numpy as np
+
+    from pipeline.core.io import load_mesh
+
+    path = _two_heads(tmp_path, base, scale_second=0.8)
+    out = tmp_path / "clean"
+    assert main(["clean", str(path), "--out", str(out), "--multiple-heads", "largest", "-q"]) == 0
+    st = read_json(out / "status.json")
+    assert st["ok"] and any("kept the largest, dropped 1" in w for w in st["metrics"]["warnings"])
+    mesh = load_mesh(out / st["outputs"]["mesh"])
+    # the kept head is the full-size one, in place
+    assert np.ptp(mesh.vertices[:, 0]) == pytest.approx(np.ptp(base.vertices[:, 0]), rel=0.02)
+    assert abs(mesh.vertices[:, 0].mean() - base.vertices[:, 0].mean()) < 20

@@ -110,7 +110,7 @@ def _run(args) -> int:
     from .repair import CleanParams
 
     params = CleanParams(max_hole_mm=args.max_hole_mm, min_component_fraction=args.min_component_fraction,
-                         unit=args.unit)
+                         unit=args.unit, multiple_heads=args.multiple_heads)
     scans = args.scans
     failed = 0
     for s in tqdm(scans, desc="clean", disable=args.quiet or len(scans) < 2):
@@ -138,6 +138,9 @@ def register(sub) -> None:
     p.add_argument("--id", default=None, help="scan id to record (default: from the input)")
     p.add_argument("--unit", default=None, choices=["mm", "cm", "dm", "m"], help="force the input unit")
     p.add_argument("--max-hole-mm", type=float, default=60.0, help="close holes with a shorter perimeter")
+    p.add_argument("--multiple-heads", choices=["fail", "largest"], default="fail",
+                   help="a file with several head-sized surfaces: fail (default: the file names one subject) "
+                        "or keep the largest with a warning in the record")
     p.add_argument("--min-component-fraction", type=float, default=0.1,
                    help="remove components whose size is below this fraction of the largest")
     p.set_defaults(func=_run)

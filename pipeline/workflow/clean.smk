@@ -10,11 +10,13 @@ rule clean:
         hole=config["clean"]["max_hole_mm"],
         comp=config["clean"]["min_component_fraction"],
         unit=lambda wc: f"--unit {config['clean']['unit']}" if config["clean"].get("unit") else "",
+        heads=config["clean"]["multiple_heads"],
     log:
         os.path.join(LOGS, "clean", "{scan}.log"),
     shell:
         "scan3dmm clean {input} --out {params.out} --id {wildcards.scan} --max-hole-mm {params.hole} "
-        "--min-component-fraction {params.comp} {params.unit} --record-failure -q > {log} 2>&1"
+        "--min-component-fraction {params.comp} {params.unit} --multiple-heads {params.heads} --record-failure -q "
+        "> {log} 2>&1"
 
 
 rule clean_report:
