@@ -206,3 +206,28 @@ def test_two_heads_keep_the_largest_with_a_warning(tmp_path, base):
     # the kept head is the full-size one, in place
     assert np.ptp(mesh.vertices[:, 0]) == pytest.approx(np.ptp(base.vertices[:, 0]), rel=0.02)
     assert abs(mesh.vertices[:, 0].mean() - base.vertices[:, 0].mean()) < 20
+
+
+@pytest.mark.parametrize("factor,unit,warns", [(1 / 25.4, "cm", "pass --unit in"), (1e-5, None, "fits no unit"),
+                                               (1.0, "mm", None)])
+def test_doubtful_units_are_warned_with_the_size(tmp_path, base, factor, unit, warns):
+    import trimesh
+
+    from pipeline.core.io import save_mesh
+
+    path = tmp_path / "head.ply"
+    save_mesh(trimesh.Trimesh(base.vertices * factor, base.faces, process=False), path)
+    out = tmp_path / "clean"
+    assert main(["clean", str(path), "--out", str(out), "--record-failure", "-q"]) == 0
+    st = read_json(out / "status.json")
+    if unit:
+        assert st["metrics"]["unit"] == unit
+    got = [w for w in st.get("metrics", {}).get("warnings", []) if "head size" in w]
+    if warns:
+        assert got and warns in got[0] and "file units" in got[0], st
+    else:
+        assert got == []
+    if warns == "pass --unit in":
+        assert main(["clean", str(path), "--out", str(tmp_path / "inch"), "--unit", "in", "-q"]) == 0
+        st2 = read_json(tmp_path / "inch" / "status.json")
+        assert st2["metrics"]["to_mm"] == 25.4 and not any("head size" in w for w in st2["metrics"]["warnings"])

@@ -136,7 +136,8 @@ def register(sub) -> None:
                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
     p.add_argument("scans", nargs="+", metavar="SCAN", help="mesh file(s) or demo-data status.json")
     p.add_argument("--id", default=None, help="scan id to record (default: from the input)")
-    p.add_argument("--unit", default=None, choices=["mm", "cm", "dm", "m"], help="force the input unit")
+    p.add_argument("--unit", default=None, choices=["mm", "cm", "dm", "m", "in"],
+                   help="force the input unit (inches are never detected: pass --unit in)")
     p.add_argument("--max-hole-mm", type=float, default=60.0, help="close holes with a shorter perimeter")
     p.add_argument("--multiple-heads", choices=["fail", "largest"], default="fail",
                    help="a file with several head-sized surfaces: fail (default: the file names one subject) "

@@ -175,17 +175,21 @@ def clean_scan(path: str, params: CleanParams | None = None):
     import pymeshlab as ml
 
     from ..core.io import MeshError, load_mesh
-    from .units import UNIT_TO_MM, detect_unit
+    from .units import FORCED_UNITS, detect_unit, unit_warning
 
     params = params or CleanParams()
     raw = load_mesh(path)  # validates: names the file and the problem
     V0, F0 = np.asarray(raw.vertices, float), np.asarray(raw.faces, np.int64)
+    unit_note = None
     if params.unit:
-        if params.unit not in UNIT_TO_MM:
-            raise ValueError(f"{path}: unknown unit '{params.unit}' (use one of {', '.join(UNIT_TO_MM)})")
-        unit, to_mm, size = params.unit, UNIT_TO_MM[params.unit], float("nan")
+        if params.unit not in FORCED_UNITS:
+            raise ValueError(f"{path}: unknown unit '{params.unit}' (use one of {', '.join(FORCED_UNITS)})")
+        unit, to_mm, size = params.unit, FORCED_UNITS[params.unit], float("nan")
     else:
         unit, to_mm, size = detect_unit(V0, F0)
+        unit_note = unit_warning(size, unit)
+        if unit_note:
+            log.warning("%s: %s", path, unit_note)
     before = count_defects(V0, F0, params.min_component_fraction, params.max_hole_mm, to_mm)
     log.info("%s: %d vertices, %d faces, unit %s (size %.3g -> %.0f mm)", path, len(V0), len(F0), unit, size,
              size * to_mm)
@@ -231,7 +235,7 @@ def clean_scan(path: str, params: CleanParams | None = None):
             "has_color": colour["kind"] == "vertex",
             "has_texture": colour["image"] is not None,
             "colour": colour["kind"] or "none",
-            "warnings": list(raw.metadata.get("colour_warnings", [])) + ([head_warning] if head_warning else [])}
+            "warnings": list(raw.metadata.get("colour_warnings", [])) + [w for w in (unit_note, head_warning) if w]}
     if colour["image"] is not None:
         info["texture_size"] = list(colour["image"].shape[1::-1])
         info["texture_files"] = list(raw.metadata.get("texture_files", []))

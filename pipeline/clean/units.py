@@ -13,7 +13,10 @@ from __future__ import annotations
 import numpy as np
 
 UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "dm": 100.0, "m": 1000.0}
+FORCED_UNITS = UNIT_TO_MM | {"in": 25.4}   # inches only when asked for: 2.5x from cm, too close to detect
 REFERENCE_HEAD_MM = 250.0
+PLAUSIBLE_MM = (80.0, 790.0)    # the sizes the detection resolves safely (module docstring)
+FULL_HEAD_MM = (170.0, 450.0)   # a whole head with some neck
 
 
 def scan_size(vertices: np.ndarray, faces: np.ndarray | None = None) -> float:
@@ -32,6 +35,21 @@ def scan_size(vertices: np.ndarray, faces: np.ndarray | None = None) -> float:
     C = V - V.mean(0)
     _, _, vt = np.linalg.svd(C[:: max(1, len(C) // 20000)], full_matrices=False)
     return float(np.ptp(C @ vt.T, axis=0).max())
+
+
+def unit_warning(size: float, unit: str) -> str | None:
+    """A warning when the detected unit is doubtful (None when the size is unremarkable):
+    the head fits no unit (outside ``PLAUSIBLE_MM`` in every unit), or it is smaller than a
+    whole head in the detected cm but a whole head if the file were in inches (a face-only
+    scan in cm looks the same: the user must say)."""
+    size_mm = size * UNIT_TO_MM[unit]
+    if not PLAUSIBLE_MM[0] <= size_mm <= PLAUSIBLE_MM[1]:
+        return (f"head size {size:.4g} file units fits no unit: read as {unit} it is {size_mm:.0f} mm "
+                f"(a head is {PLAUSIBLE_MM[0]:.0f}-{PLAUSIBLE_MM[1]:.0f} mm); check the scan or pass --unit")
+    if unit == "cm" and size_mm < FULL_HEAD_MM[0] and FULL_HEAD_MM[0] <= size * 25.4 <= FULL_HEAD_MM[1]:
+        return (f"head size {size:.4g} file units read as cm is {size_mm:.0f} mm, small for a whole head; "
+                f"in inches it would be {size * 25.4:.0f} mm: if the file is in inches pass --unit in")
+    return None
 
 
 def detect_unit(vertices: np.ndarray, faces: np.ndarray | None = None) -> tuple[str, float, float]:
