@@ -75,6 +75,18 @@ def setup_logging(verbose: int = 0, quiet: bool = False, logfile: str | None = N
                         datefmt="%H:%M:%S", handlers=handlers, force=True)
 
 
+def error_line(stage: str, exc: BaseException) -> str:
+    """``scan3dmm <stage>: error: <reason>``; the reason names the scan when a stage failed for
+    one (``run_stage`` tags the exception) and the message does not already say it."""
+    from .core.status import one_line
+
+    reason = one_line(exc)
+    scan = getattr(exc, "scan3dmm_scan", None)
+    if scan and scan not in reason:
+        reason = f"scan {scan}: {reason}"
+    return f"scan3dmm {stage}: error: {reason}"
+
+
 def _terminate(signum, frame):  # noqa: ARG001
     # SIGTERM (Snakemake cancelling a job, a SLURM time limit) unwinds like Ctrl-C, so every
     # atomic writer's `finally` removes its temp file.
@@ -102,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         from .core.status import one_line
 
         logging.getLogger("scan3dmm").debug("traceback", exc_info=True)
-        print(f"scan3dmm {args.stage}: error: {one_line(exc)}", file=sys.stderr)
+        print(error_line(args.stage, exc), file=sys.stderr)
         return 1
     return int(rc or 0)
 

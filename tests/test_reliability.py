@@ -231,3 +231,16 @@ def test_doubtful_units_are_warned_with_the_size(tmp_path, base, factor, unit, w
         assert main(["clean", str(path), "--out", str(tmp_path / "inch"), "--unit", "in", "-q"]) == 0
         st2 = read_json(tmp_path / "inch" / "status.json")
         assert st2["metrics"]["to_mm"] == 25.4 and not any("head size" in w for w in st2["metrics"]["warnings"])
+
+
+def test_cli_error_names_the_scan(tmp_path):
+    from pipeline.cli import error_line
+
+    with pytest.raises(StageError) as ei:
+        run_stage("landmarks", "s042", tmp_path / "lm", lambda st: (_ for _ in ()).throw(StageError("no face in 42 views")))
+    assert error_line("landmarks", ei.value) == "scan3dmm landmarks: error: scan s042: no face in 42 views"
+    assert read_json(tmp_path / "lm" / "status.json")["scan"] == "s042"
+    # a reason that already names the scan (a path, an upstream record) is not prefixed twice
+    err = StageError("/data/s042/scan.ply: empty file (0 bytes)")
+    err.scan3dmm_scan = "s042"
+    assert error_line("clean", err) == "scan3dmm clean: error: /data/s042/scan.ply: empty file (0 bytes)"

@@ -196,6 +196,7 @@ def run_stage(stage: str, scan: str, out_dir: str | Path, fn: Callable[[StageSta
         st.outputs = {}
         st.write(out_dir)
         if not record_failure:
+            exc.scan3dmm_scan = scan   # the CLI's error line names the scan
             raise
         return st
     st.seconds = round(time.perf_counter() - t0, 3)
