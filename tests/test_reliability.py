@@ -244,3 +244,9 @@ def test_cli_error_names_the_scan(tmp_path):
     err = StageError("/data/s042/scan.ply: empty file (0 bytes)")
     err.scan3dmm_scan = "s042"
     assert error_line("clean", err) == "scan3dmm clean: error: /data/s042/scan.ply: empty file (0 bytes)"
+
+
+def test_wrap_on_a_missing_folder_says_so(tmp_path, capsys):
+    assert main(["wrap", str(tmp_path / "nowhere"), "--out", str(tmp_path / "w"), "-q"]) == 1
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'nowhere'}: no such file or folder" in err and "--landmarks" in err

@@ -64,6 +64,9 @@ def resolve_inputs(scan: str | Path, landmarks: str | Path | None):
     """``(aligned mesh path, landmarks.json path)`` from a mesh + ``--landmarks`` or from a
     landmarks stage ``status.json`` / folder."""
     scan = Path(scan)
+    if not scan.exists():
+        raise FileNotFoundError(f"{scan}: no such file or folder (expected a landmarks stage folder or its "
+                                "status.json, or a mesh with --landmarks)")
     if scan.name == "status.json" or scan.is_dir():
         st, folder = require_ok(scan)
         try:
