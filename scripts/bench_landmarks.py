@@ -48,19 +48,23 @@ DEV_DUMP = bool(os.environ.get("SCAN3DMM_BENCH_DUMP"))  # per-scan points in the
 
 # The geometric refinement and the model-fit gate of the new method (chosen on DEV_SEED).
 NEW = {"cavity": 2.5, "geometric": {"points": (48, 54), "scale_mm": 3.0, "search_mm": 3.0, "carry": False},
-       "fit_gate_mm": 0.0, "fit_expressions": "all"}
+       "fit_gate_mm": 0.0, "fit_expressions": "no_eyes"}
 # The landed method before issue 12 (its constructor defaults then).
-CURRENT = {"cavity": 0.0, "geometric": None, "fit_gate_mm": 0.0}
+CURRENT = {"cavity": 0.0, "geometric": None, "fit_gate_mm": 0.0, "fit_expressions": None}
 METHODS = {
     "current": CURRENT,
     "new": NEW,
     # Development variants (``--methods``): one change at a time.
-    "cavity_only": {"cavity": 2.5, "geometric": None, "fit_gate_mm": 0.0},
-    "cavity_alone": {"cavity": 2.5, "cavity_alone": True, "geometric": None, "fit_gate_mm": 0.0},
-    "cavity_2": {"cavity": 2.0, "geometric": None, "fit_gate_mm": 0.0},
-    "cavity_uncalibrated": {"cavity": 2.5, "geometric": None, "fit_gate_mm": 0.0, "calibrate": False},
-    "geometric_only": {"cavity": 0.0, "geometric": NEW["geometric"], "fit_gate_mm": 0.0},
-    "gate_only": {"cavity": 0.0, "geometric": None, "fit_gate_mm": 3.0},
+    "cavity_only": {**CURRENT, "cavity": 2.5},
+    "cavity_alone": {**CURRENT, "cavity": 2.5, "cavity_alone": True},
+    "cavity_2": {**CURRENT, "cavity": 2.0},
+    "cavity_uncalibrated": {**CURRENT, "cavity": 2.5, "calibrate": False},
+    "geometric_only": {**CURRENT, "geometric": NEW["geometric"]},
+    "gate_only": {**CURRENT, "fit_gate_mm": 3.0},
+    "new_all_expressions": {**NEW, "fit_expressions": "all"},
+    "new_gate3": {**NEW, "fit_gate_mm": 3.0},
+    "new_jaw_only": {**NEW, "fit_expressions": None},
+    "new_no_eye_expressions": {**NEW, "fit_expressions": "no_eyes"},
     "current_base_convention": {**CURRENT, "convention": "base"},
     "current_colour_table": {**CURRENT, "convention": "colour_table"},
     "current_uncalibrated": {**CURRENT, "calibrate": False},
@@ -181,6 +185,34 @@ def summarize(rows, variants) -> dict:
 
 LABELS = {"current": "current (landed)", "new": "new"}
 
+NOTES = """What changed (issue 12, items 3 and 5), each setting chosen on the dev seed (`landmarks_dev.md`):
+
+* **Untextured scans: a curvature-shaded second modality** (`cavity=2.5`): the scan rendered with
+  accessibility shading (`geometric.cavity_colors`, concavity `n . (p - S^k p)` at 2.5 mm) makes the
+  eye fissures, lid creases, lip line and nostrils dark as in a photograph; calibrated on the base
+  head shaded the same way; its views share the median with the grey ones. Surrey grey, dev (5
+  scans): detections 4.48 -> 3.60 mm, with the fit 3.47 -> 3.08 mm (cavity alone, 2.0 mm scale or
+  uncalibrated: no better).
+* **Geometric refinement** (`geometric.GeometricRefiner`): the cheilion (48, 54) moved to the pit of
+  the integral mean-curvature estimate h_r (r = 3 mm) within 3 mm of the fused detection: Surrey grey
+  dev 1.90 -> 1.27 mm on those points. Measured and left off (worse on a dev set): eye corners as pits
+  (endocanthion 4.60 -> 5.30 mm on Surrey), subnasale (2.54 -> 3.65), alar base (2.40 -> 2.53),
+  pronasale as the most anterior point (Surrey 2.12 -> 1.71 but ICT demo 1.44 -> 2.59), eyelids and
+  lips carried along with their corners.
+* **Model fit with expressions**: ICT's expression shapes except the 14 eyelid/gaze ones are fitted
+  with the identity (weights in [0, 1], the wrap's bounded prior fit), so a smiling or grimacing scan
+  is inside the fit's span (dev ict_expression 1.84 -> 1.40, surrey_expression 3.05 -> 2.73 mm; all 53
+  shapes: the same on the dev sets). A disagreement gate (`fit_gate_mm`, Cauchy weight on the
+  model-detection distance) is implemented and tested, but on the dev sets every gate made the
+  non-ICT sets worse than the plain half-and-half average (which helped on every set): it is off.
+* **Convention-offset table** (learned on ICT demo paint): kept. Surrey painted, dev (4 scans,
+  with fit / without): table 3.32 / 3.44 mm, colour-only table 3.30 / 3.41, base-head calibration
+  3.51 / 3.89, uncalibrated 3.36 / 4.09.
+
+The older demo-only benchmark files `landmarks_seed5.*` / `landmarks_seed7.*` are kept as they were
+(ICT demo heads, the landed method); this file replaces the old `landmarks.*`.
+"""
+
 
 def markdown(summary, seed_name: str, seed: int, n: int, load: float, methods) -> str:
     f = lambda m, k: f"{m[k]:.2f}" if m.get(k) is not None else "-"  # noqa: E731
@@ -192,7 +224,7 @@ def markdown(summary, seed_name: str, seed: int, n: int, load: float, methods) -
              "MeshMonk: 5 reference points (endocanthion r/l, pronasale, cheilion r/l) only. Jaw: ICT rows to the "
              "17 jaw vertices, Surrey rows to the true jaw-contour polyline. Surrey's truth is its iBUG-68 "
              "vertex map and ICT's its landmark vertices: the conventions differ by a millimetre or two on "
-             "some points (see the groups).", "",
+             "some points (see the groups and the bias table).", "", NOTES, "",
              "| set | method | fit | scans | detection | inner-51 mean | p95 | max | brows | nose | eyes | mouth "
              "| jaw | ears | s/scan |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, per in summary.items():
@@ -238,7 +270,14 @@ def main(argv=None):
                     "pipeline.data.sources.eval_set_dir)")
     ap.add_argument("--out", default=str(ROOT / "reports" / "bench"))
     ap.add_argument("--name", help="output file stem (default landmarks, landmarks_dev for the dev seed)")
+    ap.add_argument("--markdown-only", metavar="JSON", help="re-render the table of a stored result and exit")
     args = ap.parse_args(argv)
+    if args.markdown_only:
+        res = read_json(args.markdown_only)
+        md = markdown(res["summary"], res["seed_name"], res["seed"], res["n"], res["load_average"], list(res["methods"]))
+        write_text(Path(args.markdown_only).with_suffix(".md"), md)
+        print(md)
+        return
     seed = {"report": REPORT_SEED, "dev": DEV_SEED}.get(args.seed)
     seed = int(args.seed) if seed is None else seed
     seed_name = "report" if seed == REPORT_SEED else "dev" if seed == DEV_SEED else "other"

@@ -499,10 +499,10 @@ def test_cavity_shading_darkens_the_crease():
 
 
 def test_model_fit_gate_keeps_detections_where_the_fit_disagrees():
-    """A smiling head (ICT's mouthSmile, outside the fit's span of identity + jawOpen) with exact
-    detections: without the gate the model fit pulls the mouth towards a neutral mouth; with it
-    the mouth keeps its detections (error below half the ungated one), and the points where
-    model and detections agree are averaged as before."""
+    """A smiling head (ICT's mouthSmile) with exact detections, the fit restricted to identity +
+    jawOpen (``fit_expressions=None``) so that the smile is outside its span: without the gate
+    the model fit pulls the mouth towards a neutral mouth; with it the mouth keeps its
+    detections (error below half the ungated one)."""
     from pipeline.landmarks.landmarker import LandmarkResult, ScanLandmarker
 
     base = load_base()
@@ -514,7 +514,8 @@ def test_model_fit_gate_keeps_detections_where_the_fit_disagrees():
     err = {}
     for gate in (0.0, 1.5):
         out = LandmarkResult(truth.copy(), np.ones(68), np.zeros(68, int), np.zeros((68, 3)), sim)
-        res = ScanLandmarker(model_fit=0.5, fit_gate_mm=gate).model_refine(head, SurfaceSnapper(V, base.faces), out, base)
+        est = ScanLandmarker(model_fit=0.5, fit_gate_mm=gate, fit_expressions=None)
+        res = est.model_refine(head, SurfaceSnapper(V, base.faces), out, base)
         err[gate] = np.linalg.norm(res.landmarks68 - truth, axis=1)
     mouth = slice(48, 68)
     assert err[0.0][mouth].mean() > 0.5, err[0.0][mouth].mean()        # the fit disagrees there

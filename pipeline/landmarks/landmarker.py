@@ -227,10 +227,18 @@ def fuse_modalities(M: np.ndarray, sigma: np.ndarray, views: np.ndarray | None =
     return np.where(w.sum(axis=0) > 0, fused, np.nan), keep
 
 
+# Geometric refinement of the default method (issue 12; chosen on the evaluation sets' DEV_SEED,
+# scripts/bench_landmarks.py): the two mouth corners as surface pits. The other rules of
+# ``geometric`` (eye corners, subnasale, alar base, pronasale, carried lids and lips) made the
+# Surrey or ICT dev sets worse and are off.
+GEOMETRIC = {"points": (48, 54), "scale_mm": 3.0, "search_mm": 3.0, "carry": False}
+
+
 class ScanLandmarker:
     """Estimator: ``fit(mesh_mm)`` -> ``LandmarkResult`` (see module docstring).
 
-    Parameters are the method's knobs; none depends on a particular scan.
+    Parameters are the method's knobs; none depends on a particular scan. The method landed
+    before issue 12 is ``cavity=0, geometric=None, fit_expressions=None``.
     """
 
     def __init__(self, n_views: int = 42, view_size: int = 256, view_upsample: int = 0, detect_size: int = 512, roll_step: float = 18.0,
@@ -242,8 +250,8 @@ class ScanLandmarker:
                  tta_jitter: int = 0, tta_flip: bool = False, convention: str = "table", convention_table=None,
                  refine_rounds: int = 1, fuse: str = "weighted", eye_front_px: int = 0, keep_images: bool = True,
                  ear_method: str = "icp", ear_baseline: str | None = None, brow_prior: float = 0.5,
-                 model_fit: float = 0.5, cavity: float = 0.0, cavity_alone: bool = False, geometric=None,
-                 fit_gate_mm: float = 0.0, fit_expressions=None):
+                 model_fit: float = 0.5, cavity: float = 2.5, cavity_alone: bool = False, geometric=GEOMETRIC,
+                 fit_gate_mm: float = 0.0, fit_expressions="no_eyes"):
         self.n_views = n_views
         self.view_size = view_size
         self.view_upsample = view_upsample
@@ -294,7 +302,8 @@ class ScanLandmarker:
         # between the fitted model's landmark and the detection (``model_refine``).
         self.fit_gate_mm = float(fit_gate_mm)
         # Expression shapes fitted with the identity (``fit_shape_prior``'s ``expressions``,
-        # weights in [0, 1]; "all": ICT's 53); None: its default (jawOpen only).
+        # weights in [0, 1]; "all": ICT's 53; "no_eyes": without the 14 eyelid/gaze shapes, which
+        # on the dev sets did no better and move the lids freely); None: jawOpen only.
         self.fit_expressions = fit_expressions
 
     def lift(self, res, uv):
@@ -535,8 +544,10 @@ class ScanLandmarker:
         seen = np.isfinite(detected).all(axis=1)   # a point no view could lift is not a target
         try:
             surface = ScanSurface(sim.apply(np.asarray(surface_mesh.vertices, float)), np.asarray(surface_mesh.faces))
-            kw = {} if self.fit_expressions is None else {"expressions": self.fit_expressions,
-                                                           "expression_bounds": (0.0, 1.0)}
+            ex = self.fit_expressions
+            if ex == "no_eyes":   # ICT's expressions without the eyelid/gaze shapes
+                ex = tuple(n for n in base.expression_names if not n.startswith("eye"))
+            kw = {} if ex is None else {"expressions": ex, "expression_bounds": (0.0, 1.0)}
             fitted, _ = fit_shape_prior(base, surface, detected[seen], landmark_confidence=out.confidence68[seen],
                                         landmark_index=np.asarray(base.landmarks68)[seen], **kw)
         except (ValueError, IndexError, np.linalg.LinAlgError) as exc:
