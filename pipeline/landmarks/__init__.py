@@ -13,6 +13,9 @@ Stages, one concept per module:
 * ``convention``: detector-convention offsets (dlib's points vs the base mesh's landmark
   vertices) and per-point noise per render modality, calibrated once on held-out synthetic
   scans and stored (``convention_offsets.npz``).
+* ``geometric``: what the scan's surface itself says: integral mean-curvature pits and caps near
+  the detections (the cheilion refinement), curvature (accessibility) shading of untextured scans
+  for the detector's second modality, the mid-sagittal plane and mirror-pair symmetry.
 * ``landmarker``: the estimator ``ScanLandmarker`` tying these together.
 * ``qa`` and ``report``: QA pictures and the HTML landmark report; ``cli``: ``scan3dmm landmarks``.
 """
