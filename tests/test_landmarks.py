@@ -520,3 +520,25 @@ def test_model_fit_gate_keeps_detections_where_the_fit_disagrees():
     mouth = slice(48, 68)
     assert err[0.0][mouth].mean() > 0.5, err[0.0][mouth].mean()        # the fit disagrees there
     assert err[1.5][mouth].mean() < 0.5 * err[0.0][mouth].mean(), (err[1.5][mouth].mean(), err[0.0][mouth].mean())
+
+
+def test_midsagittal_plane_and_symmetrisation_of_mirror_pairs():
+    """The ICT base landmarks, turned and shifted: the fitted mid-sagittal plane is the turned
+    x = 0 plane; a mirror pair with one point displaced by 4 mm is pulled halfway (weight 1)
+    towards the reflection of its partner, and the rest stays within the base's asymmetry."""
+    from pipeline.landmarks.detect import MIRROR
+    from pipeline.landmarks.geometric import midsagittal_plane, symmetrise
+
+    base = load_base()
+    L = base.vertices[base.landmarks68].astype(float)
+    L = 0.5 * (L + L[MIRROR] * [-1, 1, 1])      # made exactly symmetric about x = 0
+    R = _random_rotation(np.random.default_rng(4))
+    P = L @ R.T + [10.0, -5.0, 3.0]
+    n, d = midsagittal_plane(P)
+    assert abs(abs(n @ R[:, 0]) - 1.0) < 1e-6
+    np.testing.assert_allclose(P[[27, 30, 33, 51]] @ n, d, atol=1e-6)
+    Q = P.copy()
+    Q[36] += 4.0 * R[:, 1]                      # right outer eye corner 4 mm up
+    S = symmetrise(Q, 1.0)
+    assert abs(np.linalg.norm(S[36] - P[36]) - 2.0) < 0.3
+    np.testing.assert_allclose(symmetrise(P, 1.0), P, atol=1e-6)
