@@ -255,7 +255,9 @@ def main(argv=None):
 
                 lms_b = dataclasses.replace(lms, base68=lms.base68 + field(lms.base68),
                                             ears_base=None if lms.ears_base is None else lms.ears_base + field(lms.ears_base))
-                cases.append((it["set"] + "+bumps", kind, Vs + field(Vs), lms_b, truth0.bumped(field_mm)))
+                tb = truth0.bumped(field_mm)
+                tb.oracle_init = G_rec  # the true head without the bumps (record base frame)
+                cases.append((it["set"] + "+bumps", kind, Vs + field(Vs), lms_b, tb))
                 n_bumps[it["set"]] = n_bumps.get(it["set"], 0) + 1
             for set_name, kind_, V0, lm, truth in cases:
                 scan_mm = apply(to_mm, V0)
@@ -291,9 +293,29 @@ def main(argv=None):
                                  mouth_unstabilized=float(np.linalg.norm(V - truth.neutral, axis=1)[region].mean()),
                                  mouth_opening_after=sres.opening_after_mm, stabilize_seconds=time.perf_counter() - t)
                     row[mname] = m
+                if getattr(truth, "oracle_init", None) is not None:
+                    # Floor of the bump rows: the new NICP schedule started from the true head
+                    # without its bumps (a perfect prior fit); what stays is what a registration
+                    # that sees only the surface cannot recover (the bumps' tangential motion).
+                    w = methods["new"][0]
+                    ears = lm.ears_base is not None
+                    tg = np.r_[lm.base68, lm.ears_base] if ears else lm.base68
+                    cf = np.r_[lm.confidence68, lm.ears_confidence] if ears else lm.confidence68
+                    t = time.perf_counter()
+                    r = w.nicp(ears).register(V0, Fs, tg, cf, init_vertices=truth.oracle_init)
+                    row["oracle_init"] = {**evaluate(base, apply(to_mm, r.vertices), truth, ss, scan_mm, lm_rec, face,
+                                                     core, visible), "seconds": time.perf_counter() - t}
                 if "expression_names" in truth.g:
                     row["true_expressions"] = {str(k): round(float(v), 3) for k, v in
                                                zip(truth.g["expression_names"], truth.g["expression_weights"])}
+                    if truth.vertices is not None:  # ICT: the weights are comparable
+                        for mname in methods:
+                            if "expressions" not in row.get(mname, {}):
+                                continue
+                            fit = row[mname]["expressions"]
+                            tr = row["true_expressions"]
+                            row[mname]["expression_error"] = float(np.mean([abs(fit.get(k, 0.0) - v) for k, v in tr.items()])) if tr else 0.0
+                            row[mname]["expression_spurious"] = float(sum(v for k, v in fit.items() if k not in tr))
                 log.info("%s", json.dumps(row, default=float))
                 rows.append(row)
     out = summarize(rows, methods, args, skipped, load_start, t_prep, time.perf_counter() - t_start)
@@ -305,7 +327,7 @@ def main(argv=None):
 
 
 KEYS = ("mean", "p95", "max", "observed_mean", "observed_p95", "surface_mean", "surface_p95", "scan_p95", "lm_wrap",
-        "lm_stage", "mouth", "mouth_face", "seconds")
+        "lm_stage", "mouth", "mouth_face", "seconds", "expression_error", "expression_spurious")
 
 
 def summarize(rows, methods, args, skipped, load_start, t_prep, t_total):
@@ -316,7 +338,9 @@ def summarize(rows, methods, args, skipped, load_start, t_prep, t_total):
             if not rr:
                 continue
             ent = {"scans": len(rr)}
-            for m in methods:
+            for m in [*methods, "oracle_init"]:
+                if not any(m in r for r in rr):
+                    continue
                 ok = [r[m] for r in rr if m in r and "error" not in r[m]]
                 ent[m] = {k: float(np.mean([x[k] for x in ok])) for k in KEYS if ok and all(k in x for x in ok)}
                 ent[m]["failed"] = len(rr) - len(ok)
@@ -355,12 +379,21 @@ def markdown(out):
                       f"{f(v, 'max', '{:.2f}')} | {f(v, 'observed_mean')} | {f(v, 'surface_mean')} / {f(v, 'surface_p95')} | "
                       f"{f(v, 'scan_p95')} | {f(v, 'lm_wrap', '{:.2f}')} / {f(v, 'lm_stage', '{:.2f}')} | "
                       f"{f(v, 'mouth')} ({f(v, 'mouth_face')}) | {f(v, 'seconds', '{:.1f}')} |")
+    ex = [(k, m, v) for k, ent in out["summary"].items() for m, v in ent.items()
+          if isinstance(v, dict) and "expression_error" in v and k.startswith("ict_expression |")]
+    if ex:
+        md += ["", "Expression weights (ICT expression heads): mean |fitted - true| over the true blendshapes, and the "
+               "sum of weights > 0.05 on blendshapes not in the truth:", ""]
+        md += [f"- {k.split(' | ')[1]} landmarks, {m}: error {v['expression_error']:.3f}, spurious {v['expression_spurious']:.2f}"
+               for k, m, v in ex]
     md += ["", "Columns (mm): ICT rows `face mean/p95/max` = per-vertex error to the true head over the face region "
            "(9409 vertices, incl. the neck below the scan cut), `observed` = the face vertices whose true position is "
            "on the scan; Surrey/MeshMonk rows (no ICT correspondence) `face mean/p95/max` = distance of the wrapped "
            "face vertices to the true noise-free surface inside its face region (`surface`, given for every set; it "
            "does not see tangential sliding). `+bumps` = the same ICT scan and truth plus 12 smooth Gaussian bumps "
-           "(radius 25 mm, amplitude up to 4 mm; outside every span), ground-truth landmarks moved with them. "
+           "(radius 25 mm, amplitude up to 4 mm; outside every span), ground-truth landmarks moved with them; "
+           "`oracle_init` = the new NICP started from the true head without its bumps (a perfect prior): the floor "
+           "of these rows for a registration that sees only the surface (the bumps also move points tangentially). "
            "`scan p95` = scan-to-wrap distance p95 over the face. `lm wrap / stage` = mean distance to the true "
            "landmarks (inner 51 where defined, MeshMonk's 5) of the wrapped head's landmark vertices / of the "
            "landmark record's points (0 with ground-truth landmarks). `mouth` = stabilized head vs the true neutral "
