@@ -71,7 +71,7 @@ def clean_one(scan: str, out: str, params, record_failure: bool = False, scan_id
         try:
             from .repair import mesh_of
 
-            write_bytes(out / "thumbnail.png", _thumbnail(mesh_of(ms, colour)))
+            write_bytes(out / "thumbnail.png", _thumbnail(_thumbnail_mesh(mesh_of(ms, colour))))
         except Exception as exc:  # noqa: BLE001 - a missing picture must not fail the scan
             log.warning("%s: no thumbnail (%s)", st.scan, exc)
             st.outputs.pop("thumbnail")
@@ -86,6 +86,21 @@ def _short(q: dict) -> str:
     keys = ["duplicate_vertices", "degenerate_faces", "non_manifold_edges", "non_manifold_vertices",
             "floating_components", "small_holes"]
     return ",".join(str(q.get(k, 0)) for k in keys)
+
+
+THUMBNAIL_FACES = 300_000
+
+
+def _thumbnail_mesh(tm):
+    """The mesh the 192-px thumbnail is rendered from: vertex-coloured scans above
+    ``THUMBNAIL_FACES`` faces are vertex-clustered (``landmarks.landmarker.cluster_decimate``) with a
+    cell of sqrt(area / THUMBNAIL_FACES) (~2 faces per cell): a thumbnail pixel covers ~2 mm, and
+    the render of a 10M-face scan costs seconds and a GPU-side copy for nothing."""
+    if len(tm.faces) <= THUMBNAIL_FACES or "uv" in tm.metadata:
+        return tm
+    from ..landmarks.landmarker import cluster_decimate
+
+    return cluster_decimate(tm, float(np.sqrt(tm.area / THUMBNAIL_FACES)))
 
 
 def _thumbnail(tm) -> bytes:

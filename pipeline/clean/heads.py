@@ -11,7 +11,8 @@ components first and applies the ``multiple_heads`` policy:
 * ``"largest"``: keep the component with the largest surface area, drop the others, and record
   a warning (status metrics ``warnings``, the cleaning report).
 
-Components come from ``trimesh.graph.connected_components`` on the face adjacency.
+Components come from ``repair.vertex_components`` (``scipy.sparse.csgraph`` on the vertex graph,
+linear time; the mesh is repaired first, so vertex and edge connectivity agree).
 """
 from __future__ import annotations
 
@@ -41,17 +42,20 @@ def head_components(V: np.ndarray, F: np.ndarray, min_extent_mm: float = 120.0,
     """Components that could each be a head: bounding diagonal >= ``min_extent_mm`` (a face
     scan is ~150-250 mm across) and area >= ``min_area_fraction`` of the largest component's
     (junk and detached ears or hair are far smaller). ``V`` in mm."""
-    import trimesh
+    from .repair import _face_areas, vertex_components
 
     V, F = np.asarray(V, float), np.asarray(F, np.int64)
     if len(F) == 0:
         return HeadComponents([], np.zeros(0), np.zeros(0))
-    comps = trimesh.graph.connected_components(trimesh.graph.face_adjacency(F), nodes=np.arange(len(F)),
-                                               min_len=1)
-    tri = V[F]
-    face_area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    area = np.array([face_area[c].sum() for c in comps])
-    extent = np.array([np.linalg.norm(np.ptp(V[np.unique(F[c])], axis=0)) for c in comps])
+    ncomp, vlab = vertex_components(F, len(V))
+    flab = vlab[F[:, 0]]
+    area = np.bincount(flab, weights=_face_areas(V, F), minlength=ncomp)
+    cand = np.flatnonzero(area >= min_area_fraction * area.max())   # few: extents only for these
+    extent = np.zeros(ncomp)
+    comps = {}
+    for i in cand:
+        comps[i] = np.flatnonzero(flab == i)
+        extent[i] = np.linalg.norm(np.ptp(V[(vlab == i) & (np.bincount(F.ravel(), minlength=len(V)) > 0)], axis=0))
     keep = (extent >= min_extent_mm) & (area >= min_area_fraction * area.max())
-    order = [i for i in np.argsort(-area) if keep[i]]
+    order = [i for i in np.argsort(-area, kind="stable") if keep[i]]
     return HeadComponents([np.asarray(comps[i]) for i in order], area[order], extent[order])

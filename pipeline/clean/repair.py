@@ -56,29 +56,111 @@ def _undirected_keys(E: np.ndarray) -> np.ndarray:
     return lo.astype(np.int64) * (int(E.max()) + 1 if len(E) else 1) + hi
 
 
-def boundary_loops(F: np.ndarray) -> list[np.ndarray]:
-    """Boundary loops of a triangle mesh as ordered vertex index arrays (edges with one face)."""
+def _unique_rows(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact duplicate rows: ``(first, inverse)`` like ``np.unique(X, axis=0, return_index=True,
+    return_inverse=True)`` (groups in lexicographic order, ``first`` the lowest index of each),
+    by a stable ``np.lexsort`` of the columns: O(n log n) on one key array per column instead of
+    the structured-dtype sort ``np.unique(axis=0)`` does (several times slower at millions of rows)."""
+    X = np.ascontiguousarray(X)
+    if len(X) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    X = X + 0.0 if X.dtype.kind == "f" else X   # -0.0 and 0.0 are the same position
+    order = np.lexsort(X.T[::-1])
+    Xs = X[order]
+    new = np.ones(len(X), bool)
+    new[1:] = (Xs[1:] != Xs[:-1]).any(axis=1)
+    inv = np.empty(len(X), np.int64)
+    inv[order] = np.cumsum(new) - 1
+    return order[new], inv
+
+
+def vertex_components(F: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
+    """Connected components of the vertex graph of the faces (``scipy.sparse.csgraph``, linear
+    time): ``(count, label per vertex)``; unreferenced vertices are components of their own.
+    Faces joined only through a vertex fall in one component (the same as joined through an edge
+    once non-manifold vertices are split or removed)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    F = np.asarray(F, np.int64)
+    E = _edges(F)
+    A = sp.coo_matrix((np.ones(len(E), np.int8), (E[:, 0], E[:, 1])), shape=(n_vertices, n_vertices)).tocsr()
+    return connected_components(A, directed=False)
+
+
+def component_bounds(label: np.ndarray, X: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-label bounding boxes ``(lo, hi)`` (n, 3) of the points ``X`` (inf/-inf for empty labels),
+    by one stable sort and ``np.minimum.reduceat`` (``ufunc.at`` is slow at millions of points)."""
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    if len(label):
+        order = np.argsort(label, kind="stable")
+        ls = label[order]
+        starts = np.r_[0, np.flatnonzero(ls[1:] != ls[:-1]) + 1]
+        Xs = X[order]
+        lo[ls[starts]] = np.minimum.reduceat(Xs, starts, axis=0)
+        hi[ls[starts]] = np.maximum.reduceat(Xs, starts, axis=0)
+    return lo, hi
+
+
+def boundary_loop_stats(V: np.ndarray, F: np.ndarray, topo: dict | None = None
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Boundary loops of a (edge-manifold) triangle mesh: the edges with one face, grouped into
+    loops as connected components of the boundary-edge graph (``scipy.sparse.csgraph``, no Python
+    walk along the loop). Returns ``(edges (B, 2), loop index per edge, perimeter per loop,
+    edge count per loop)``; loops of fewer than 3 edges are dropped (as before: not a hole).
+    ``topo``: ``edge_topology(F)`` when the caller has it (saves the edge sort)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
     F = np.asarray(F, np.int64)
     if len(F) == 0:
-        return []
+        return np.zeros((0, 2), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
     Eo = _edges(F)
-    _, inv, cnt = np.unique(_undirected_keys(Eo), return_inverse=True, return_counts=True)
-    bnd = Eo[cnt[inv] == 1]
-    nxt = {}
-    for a, b in bnd.tolist():
-        nxt.setdefault(a, b)
-    seen, loops = set(), []
-    for start in list(nxt):
-        if start in seen:
-            continue
-        loop, v = [], start
-        while v not in seen and v in nxt:
-            seen.add(v)
-            loop.append(v)
-            v = nxt[v]
-        if len(loop) >= 3:
-            loops.append(np.array(loop))
-    return loops
+    if topo is None:
+        _, inv, cnt = np.unique(_undirected_keys(Eo), return_inverse=True, return_counts=True)
+    else:
+        inv, cnt = topo["inv"], topo["count"]
+    bnd = Eo[cnt[inv.ravel()] == 1]
+    nv = int(F.max()) + 1
+    A = sp.coo_matrix((np.ones(len(bnd), np.int8), (bnd[:, 0], bnd[:, 1])), shape=(nv, nv)).tocsr()
+    _, lab = connected_components(A, directed=False)
+    _, loop = np.unique(lab[bnd[:, 0]], return_inverse=True)
+    loop = loop.ravel()
+    nloop = int(loop.max()) + 1 if len(loop) else 0
+    length = np.linalg.norm(V[bnd[:, 0]] - V[bnd[:, 1]], axis=1)
+    per = np.bincount(loop, weights=length, minlength=nloop)
+    n_e = np.bincount(loop, minlength=nloop)
+    keep = n_e >= 3
+    remap = np.cumsum(keep) - 1
+    on = keep[loop]
+    return bnd[on], remap[loop[on]], per[keep], n_e[keep]
+
+
+def edge_topology(F: np.ndarray, n_vertices: int) -> dict:
+    """Edge-based topology of a face list in one ``np.unique`` of the undirected edge keys:
+    ``non_manifold_edges`` (> 2 faces), ``non_manifold_vertices`` (a manifold vertex has as many
+    interior edges as faces, or two boundary edges and one interior edge fewer than faces),
+    ``conflict_faces`` (faces on an interior edge both faces traverse the same way) and the
+    arrays (``inv``, ``count``, unique edges ``ue``) the callers reuse."""
+    F = np.asarray(F, np.int64)
+    E = _edges(F)
+    base = int(E.max()) + 1 if len(E) else 1
+    keys = _undirected_keys(E)
+    ukeys, inv, ecnt = np.unique(keys, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    ue = np.c_[ukeys // base, ukeys % base]
+    deg_v = np.bincount(F.ravel(), minlength=n_vertices)
+    k_int = np.bincount(ue[ecnt == 2].ravel(), minlength=n_vertices)
+    k_bnd = np.bincount(ue[ecnt == 1].ravel(), minlength=n_vertices)
+    nm_v = (deg_v > 0) & (((k_bnd == 0) & (k_int != deg_v)) | (k_bnd > 2) | ((k_bnd == 2) & (k_int != deg_v - 1)))
+    fwd = (E[:, 0] < E[:, 1]).astype(float)
+    s = np.bincount(inv, weights=fwd, minlength=len(ukeys))
+    bad_edge = (ecnt == 2) & (s != 1)
+    return {"non_manifold_edges": int((ecnt > 2).sum()), "non_manifold_vertices": int(nm_v.sum()),
+            "inconsistent_normals": int(bad_edge.sum()),
+            "conflict_faces": np.unique(np.flatnonzero(bad_edge[inv]) // 3),
+            "inv": inv, "count": ecnt, "ue": ue, "deg_v": deg_v}
 
 
 def count_defects(V: np.ndarray, F: np.ndarray, min_component_fraction: float = 0.1,
@@ -92,71 +174,55 @@ def count_defects(V: np.ndarray, F: np.ndarray, min_component_fraction: float = 
     largest; holes are boundary loops (``small_holes``: perimeter below ``max_hole_mm`` and
     not the longest loop, which is the neck opening); inconsistent normals count interior
     edges both of whose faces run the same way.
-    """
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
 
+    Every count is a sort (``np.lexsort`` / 1-D ``np.unique`` on int64 keys) or a sparse
+    connected-components pass (``scipy.sparse.csgraph``): O(n log n) in the mesh size, no
+    Python loop over elements, so a 5M-vertex scan is counted in seconds.
+    """
     V = np.asarray(V, float)
     F = np.asarray(F, np.int64)
     out = {}
-    _, first, vinv = np.unique(V, axis=0, return_index=True, return_inverse=True)
-    vinv = vinv.ravel()
-    n = int(vinv.max()) + 1 if len(V) else 0
+    first, vinv = _unique_rows(V)
+    n = len(first)
     out["duplicate_vertices"] = int(len(V) - n)
     Vm = V[first]
     Fm = vinv[F] if len(F) else F
     rep = (Fm[:, 0] == Fm[:, 1]) | (Fm[:, 1] == Fm[:, 2]) | (Fm[:, 0] == Fm[:, 2])
-    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1) * to_mm**2
+    area = _face_areas(V, F) * to_mm**2
     deg = rep | (area < 1e-10)
     out["degenerate_faces"] = int(deg.sum())
     good = Fm[~deg]
     srt = np.sort(good, axis=1)
-    fkey = (srt[:, 0] * n + srt[:, 1]) * n + srt[:, 2]
-    ufk, first_f = np.unique(fkey, return_index=True)
-    out["duplicate_faces"] = int(len(good) - len(ufk))
+    # (a, b, c) -> one int64 in two steps ((a, b) pair id, then c): n**3 overflows int64 at 2M vertices
+    _, pair = np.unique(srt[:, 0] * n + srt[:, 1], return_inverse=True)
+    _, first_f = np.unique(pair.ravel() * n + srt[:, 2], return_index=True)
+    out["duplicate_faces"] = int(len(good) - len(first_f))
     good = good[np.sort(first_f)]
-    E = _edges(good)
-    keys = _undirected_keys(E)
-    ukeys, inv, ecnt = np.unique(keys, return_inverse=True, return_counts=True)
-    out["non_manifold_edges"] = int((ecnt > 2).sum())
-    # Non-manifold vertices: manifold ones have (#incident faces) == (#incident interior edges)
-    # when interior, or exactly two boundary edges when on the boundary.
-    deg_v = np.bincount(good.ravel(), minlength=n)
-    ue = np.c_[ukeys // (int(E.max()) + 1), ukeys % (int(E.max()) + 1)] if len(E) else np.zeros((0, 2), int)
-    k_int = np.bincount(ue[ecnt == 2].ravel(), minlength=n)
-    k_bnd = np.bincount(ue[ecnt == 1].ravel(), minlength=n)
-    nm_v = (deg_v > 0) & (((k_bnd == 0) & (k_int != deg_v)) | (k_bnd > 2) | ((k_bnd == 2) & (k_int != deg_v - 1)))
-    out["non_manifold_vertices"] = int(nm_v.sum())
+    topo = edge_topology(good, n)
+    out["non_manifold_edges"] = topo["non_manifold_edges"]
+    out["non_manifold_vertices"] = topo["non_manifold_vertices"]
     referenced = np.zeros(len(V), bool)
     referenced[F.ravel()] = True
     out["unreferenced_vertices"] = int((~referenced).sum())
     if len(good):
-        # Components over vertices joined by edges.
-        A = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n))
-        ncomp, lab = connected_components(A, directed=False)
-        used = deg_v > 0
-        lab_u, Vu = lab[used], Vm[used]
-        lo = np.full((ncomp, 3), np.inf)
-        hi = np.full((ncomp, 3), -np.inf)
-        np.minimum.at(lo, lab_u, Vu)
-        np.maximum.at(hi, lab_u, Vu)
+        ncomp, lab = vertex_components(good, n)
+        used = topo["deg_v"] > 0
+        lo, hi = component_bounds(lab[used], Vm[used], ncomp)
         present = np.isfinite(lo[:, 0])
         diag = np.linalg.norm(hi[present] - lo[present], axis=1)
         out["floating_components"] = int((diag < min_component_fraction * diag.max()).sum())
         out["components"] = int(present.sum())
     else:
         out["floating_components"] = out["components"] = 0
-    manifold = good if out["non_manifold_edges"] == 0 else good[(ecnt[inv] <= 2).reshape(-1, 3).all(axis=1)]
-    loops = boundary_loops(manifold)
-    per = [float(np.linalg.norm(Vm[l] - Vm[np.roll(l, -1)], axis=1).sum() * to_mm) for l in loops]
-    out["holes"] = len(loops)
+    manifold = good if out["non_manifold_edges"] == 0 else good[(topo["count"][topo["inv"]] <= 2).reshape(-1, 3).all(axis=1)]
+    _, _, per, _ = boundary_loop_stats(Vm, manifold, topo if manifold is good else None)
+    per = per * to_mm
+    out["holes"] = int(len(per))
     if max_hole_mm is not None:
-        longest = max(per) if per else 0.0
-        out["small_holes"] = int(sum(1 for p in per if p < max_hole_mm and p < longest))
-    out["largest_boundary_mm"] = round(max(per), 1) if per else 0.0
-    fwd = (E[:, 0] < E[:, 1]).astype(float)
-    s = np.bincount(inv, weights=fwd, minlength=len(ukeys))
-    out["inconsistent_normals"] = int(((ecnt == 2) & (s != 1)).sum())
+        longest = per.max() if len(per) else 0.0
+        out["small_holes"] = int(((per < max_hole_mm) & (per < longest)).sum())
+    out["largest_boundary_mm"] = round(float(per.max()), 1) if len(per) else 0.0
+    out["inconsistent_normals"] = topo["inconsistent_normals"]
     return out
 
 
@@ -198,27 +264,40 @@ def clean_scan(path: str, params: CleanParams | None = None):
     if to_mm != 1.0:
         ms.compute_matrix_from_scaling_or_normalization(axisx=to_mm, axisy=to_mm, axisz=to_mm, uniformflag=True,
                                                         freeze=True)
+    repair = True
     for _ in range(8):  # closing holes can create new small defects: repeat until clean
-        _repair_elements(ms, params)
+        if repair:
+            _repair_elements(ms, params)
         V, F = _arrays(ms)
         if len(F) == 0:
             raise MeshError(path, "nothing left after removing defects")
-        closed = _close_small_holes(ms, V, F, params.max_hole_mm)
-        conflicts = _orientation_conflict_faces(_arrays(ms)[1])
+        topo = edge_topology(F, len(V))
+        closed = _close_small_holes(ms, V, F, params.max_hole_mm, topo)
+        if closed:
+            F = _arrays(ms)[1]
+            topo = edge_topology(F, len(V))
+        conflicts = topo["conflict_faces"]
         if len(conflicts):
             ms.meshing_re_orient_faces_coherently()
-            conflicts = _orientation_conflict_faces(_arrays(ms)[1])
+            F = _arrays(ms)[1]
+            topo = edge_topology(F, len(V))
+            conflicts = topo["conflict_faces"]
         # Faces that still cannot be oriented consistently with their neighbours (a locally
         # non-orientable patch) and zero-area slivers from hole filling are cut out; the hole
         # they leave is closed on the next pass.
-        V, F = _arrays(ms)
         bad = np.union1d(conflicts, np.where(_face_areas(V, F) < 1e-10)[0])
         if len(bad):
             _remove_faces(ms, bad)
+            repair = True
             continue
-        topo = ms.get_topological_measures()
-        if not closed and topo["non_two_manifold_edges"] == 0 and topo["non_two_manifold_vertices"] == 0:
+        if topo["non_manifold_edges"] or topo["non_manifold_vertices"]:
+            repair = True
+            continue
+        if not closed:
             break
+        # Hole filling (ear cutting on the loop's own vertices) adds no vertex, component or
+        # non-manifold element (just checked): the next pass only looks for holes left open.
+        repair = False
     V, F = _arrays(ms)
     head_warning = _several_heads(ms, V, F, path, params.multiple_heads)
     if head_warning:
@@ -386,16 +465,6 @@ def _face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
 
 
-def _orientation_conflict_faces(F: np.ndarray) -> np.ndarray:
-    """Faces on interior edges that both faces traverse in the same direction."""
-    E = _edges(np.asarray(F, np.int64))
-    _, inv, cnt = np.unique(_undirected_keys(E), return_inverse=True, return_counts=True)
-    fwd = (E[:, 0] < E[:, 1]).astype(float)
-    s = np.bincount(inv, weights=fwd, minlength=len(cnt))
-    bad_edge = (cnt == 2) & (s != 1)
-    return np.unique(np.where(bad_edge[inv])[0] // 3)
-
-
 def _remove_faces(ms, faces: np.ndarray) -> None:
     m = ms.current_mesh()
     flag = np.zeros(m.face_number())
@@ -436,23 +505,22 @@ def _repair_elements(ms, params: CleanParams) -> None:
     ms.meshing_remove_unreferenced_vertices()
 
 
-def _close_small_holes(ms, V, F, max_hole_mm: float) -> bool:
+def _close_small_holes(ms, V, F, max_hole_mm: float, topo: dict | None = None) -> bool:
     """Close boundary loops shorter than ``max_hole_mm``; never the longest (neck) loop.
-    Returns whether there was a hole to close."""
-    loops = boundary_loops(F)
-    if len(loops) < 2:
+    Returns whether there was a hole to close. ``topo``: ``edge_topology(F)`` if known."""
+    bnd, loop, per, lens = boundary_loop_stats(V, F, topo)
+    if len(per) < 2:
         return False
-    per = np.array([np.linalg.norm(V[l] - V[np.roll(l, -1)], axis=1).sum() for l in loops])
-    lens = np.array([len(l) for l in loops])
     small = (per < max_hole_mm) & (per < per.max())
     if not small.any():
         return False
     # pymeshlab measures hole size in edges and can restrict closing to holes touching selected
     # faces: select the faces on the small loops only, so the hole size limit in edges cannot
     # reach the neck or other large holes.
-    small_v = np.concatenate([loops[i] for i in np.where(small)[0]])
+    on_v = np.zeros(len(V), bool)
+    on_v[bnd[small[loop]].ravel()] = True
     m = ms.current_mesh()
-    on_small = np.isin(F, small_v).any(axis=1).astype(float)
+    on_small = on_v[np.asarray(F)].any(axis=1).astype(float)
     name = f"scan3dmm_hole_{_remove_faces.calls}"
     _remove_faces.calls += 1
     m.add_face_custom_scalar_attribute(on_small, name)
@@ -464,14 +532,17 @@ def _close_small_holes(ms, V, F, max_hole_mm: float) -> bool:
 
 
 def _largest_component_diag_pct(ms) -> float:
-    """Largest component's bbox diagonal as a fraction of the whole mesh's diagonal."""
-    import trimesh
-
+    """Largest component's bbox diagonal as a fraction of the whole mesh's diagonal (components
+    by ``vertex_components``: called after non-manifold vertices are removed, where vertex and
+    edge connectivity agree)."""
     V, F = _arrays(ms)
-    tm = trimesh.Trimesh(V, F, process=False, validate=False)
-    labels = trimesh.graph.connected_component_labels(tm.face_adjacency, node_count=len(F))
-    big = np.bincount(labels).argmax()
-    pv = V[np.unique(F[labels == big])]
+    if len(F) == 0:
+        return 1.0
+    ncomp, lab = vertex_components(F, len(V))
+    used = np.zeros(len(V), bool)
+    used[F.ravel()] = True
+    big = np.bincount(lab[F[:, 0]], minlength=ncomp).argmax()
+    pv = V[used & (lab == big)]
     whole = np.linalg.norm(np.ptp(V, axis=0))
     return float(np.linalg.norm(np.ptp(pv, axis=0)) / whole) if whole > 0 else 1.0
 

@@ -20,15 +20,18 @@ FULL_HEAD_MM = (170.0, 450.0)   # a whole head with some neck
 
 
 def scan_size(vertices: np.ndarray, faces: np.ndarray | None = None) -> float:
-    """Largest extent of the largest connected component (oriented bounding box)."""
-    import trimesh
+    """Largest extent of the largest connected component (oriented bounding box); components by
+    ``repair.vertex_components`` (sparse connected components, linear time)."""
+    from .repair import vertex_components
 
     V = np.asarray(vertices, float)
     if faces is not None and len(faces):
-        labels = trimesh.graph.connected_component_labels(
-            trimesh.Trimesh(V, faces, process=False).face_adjacency, node_count=len(faces))
-        big = np.bincount(labels).argmax()
-        V = V[np.unique(np.asarray(faces)[labels == big])]
+        F = np.asarray(faces, np.int64)
+        ncomp, lab = vertex_components(F, len(V))
+        big = np.bincount(lab[F[:, 0]], minlength=ncomp).argmax()
+        used = np.zeros(len(V), bool)
+        used[F.ravel()] = True
+        V = V[used & (lab == big)]
     if len(V) < 4:
         return float(np.ptp(V, axis=0).max()) if len(V) else 0.0
     # PCA-oriented extent: robust to any rotation of the scan.
