@@ -165,23 +165,23 @@ def test_smiling_head_wraps_and_its_expression_is_recovered_and_removed(base):
     res = Wrapper().wrap(scan.vertices, scan.faces, _landmarks(base, GV))
     fm = base.face_mask
     e = np.linalg.norm(res.vertices - GV, axis=1)[fm]
-    assert e.mean() < 0.3 and np.percentile(e, 95) < 0.8, (e.mean(), np.percentile(e, 95))  # measured 0.0x / 0.1x
-    for name, truth in SMILE.items():
-        assert abs(res.prior[name] - truth) < 0.1, (name, res.prior[name], truth)
+    assert e.mean() < 0.1 and np.percentile(e, 95) < 0.25, (e.mean(), np.percentile(e, 95))  # measured 0.023 / 0.060
+    for name, truth in SMILE.items():  # measured within 0.026
+        assert abs(res.prior[name] - truth) < 0.06, (name, res.prior[name], truth)
     others = [abs(v) for k, v in res.prior.items() if k in base.expression_names and k not in SMILE]
-    assert max(others) < 0.15 and sum(others) < 0.5, sorted(others)[-3:]
+    assert max(others) < 0.05 and sum(others) < 0.1, sorted(others)[-3:]  # measured sum 0.002
     assert res.metrics["expressions"]["mouthSmile_L"] > 0.8
     # The landed prior (identity + jawOpen only) bends the identity to imitate the smile.
     old = Wrapper(prior_expressions=["jawOpen"], prior_expression_bounds=None).wrap(
         scan.vertices, scan.faces, _landmarks(base, GV))
-    assert np.linalg.norm(old.vertices - GV, axis=1)[fm].mean() > 3 * e.mean()
+    assert np.linalg.norm(old.vertices - GV, axis=1)[fm].mean() > 0.5  # measured 1.31 mm
     # Stabilized with the wrap's weights: the neutral head, mouth closed.
     st = MouthStabilizer()
     c = res.prior
     sres = st.transform(res.vertices, {k: c[k] for k in base.expression_names}, c["scale"], [c["rx"], c["ry"], c["rz"]])
     neutral = base.shape(w)
     en = np.linalg.norm(sres.vertices - neutral, axis=1)
-    assert en[st.free].mean() < 0.5 and en[fm].mean() < 0.3, (en[st.free].mean(), en[fm].mean())
+    assert en[st.free].mean() < 0.1 and en[fm].mean() < 0.1, (en[st.free].mean(), en[fm].mean())  # 0.027 / 0.021
     assert en[st.free].mean() < 0.2 * np.linalg.norm(res.vertices - neutral, axis=1)[st.free].mean()
     assert sres.expression_source == "wrap" and sres.opening_after_mm < 1.0
 
