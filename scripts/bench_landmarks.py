@@ -48,9 +48,9 @@ DEV_DUMP = bool(os.environ.get("SCAN3DMM_BENCH_DUMP"))  # per-scan points in the
 
 # The geometric refinement and the model-fit gate of the new method (chosen on DEV_SEED).
 NEW = {"cavity": 2.5, "geometric": {"points": (48, 54), "scale_mm": 3.0, "search_mm": 3.0, "carry": False},
-       "fit_gate_mm": 0.0, "fit_expressions": "no_eyes"}
+       "fit_gate_mm": 0.0, "fit_expressions": "no_eyes", "hole_mm": 3.0}
 # The landed method before issue 12 (its constructor defaults then).
-CURRENT = {"cavity": 0.0, "geometric": None, "fit_gate_mm": 0.0, "fit_expressions": None}
+CURRENT = {"cavity": 0.0, "geometric": None, "fit_gate_mm": 0.0, "fit_expressions": None, "hole_mm": 0.0}
 METHODS = {
     "current": CURRENT,
     "new": NEW,
@@ -63,6 +63,7 @@ METHODS = {
     "gate_only": {**CURRENT, "fit_gate_mm": 3.0},
     "new_all_expressions": {**NEW, "fit_expressions": "all"},
     "new_gate3": {**NEW, "fit_gate_mm": 3.0},
+    "new_no_hole": {**NEW, "hole_mm": 0.0},
     "new_jaw_only": {**NEW, "fit_expressions": None},
     "new_no_eye_expressions": {**NEW, "fit_expressions": "no_eyes"},
     "current_base_convention": {**CURRENT, "convention": "base"},
@@ -205,6 +206,10 @@ NOTES = """What changed (issue 12, items 3 and 5), each setting chosen on the de
   shapes: the same on the dev sets). A disagreement gate (`fit_gate_mm`, Cauchy weight on the
   model-detection distance) is implemented and tested, but on the dev sets every gate made the
   non-ICT sets worse than the plain half-and-half average (which helped on every set): it is off.
+* **Landmarks over a hole** (`hole_mm=3`, the ears' rule): a fitted model landmark farther than 3 mm
+  from the scan lies over a hole (an eye the scanner missed); the model alone places it and it is not
+  snapped onto the rim. Dev ict_eye_hole (4 scans): 2.47, 1.87, 1.88, 2.45 -> 1.43, 1.36, 1.31, 1.58 mm;
+  Surrey unchanged.
 * **Convention-offset table** (learned on ICT demo paint): kept. Surrey painted, dev (4 scans,
   with fit / without): table 3.32 / 3.44 mm, colour-only table 3.30 / 3.41, base-head calibration
   3.51 / 3.89, uncalibrated 3.36 / 4.09.

@@ -542,3 +542,31 @@ def test_midsagittal_plane_and_symmetrisation_of_mirror_pairs():
     S = symmetrise(Q, 1.0)
     assert abs(np.linalg.norm(S[36] - P[36]) - 2.0) < 0.3
     np.testing.assert_allclose(symmetrise(P, 1.0), P, atol=1e-6)
+
+
+def test_model_fit_places_landmarks_over_a_hole_from_the_model():
+    """A head of the model with a scanner hole (18 mm) across the right eye: the detections
+    there could only be lifted onto the hole's rim. With ``hole_mm`` the model fit places the
+    points over the hole from the fitted model (not snapped back onto the rim): the right eye's
+    error falls below half of what the plain blend leaves."""
+    from pipeline.landmarks.landmarker import LandmarkResult, ScanLandmarker
+
+    base = load_base()
+    V = base.shape(np.random.default_rng(6).normal(size=20)).astype(float)
+    truth = V[base.landmarks68]
+    centre = truth[36:42].mean(axis=0)
+    keep = np.linalg.norm(V[base.faces] - centre, axis=2).min(axis=1) > 18.0
+    scan = trimesh.Trimesh(V, base.faces[keep], process=False)
+    scan.remove_unreferenced_vertices()
+    Vs, Fs = np.asarray(scan.vertices), np.asarray(scan.faces)
+    snap = SurfaceSnapper(Vs, Fs)
+    detected = snap(truth).points                 # eye points land on the rim
+    sim = Similarity(1.0, np.eye(3), np.zeros(3), rms=1.0)
+    err = {}
+    for hole_mm in (0.0, 3.0):
+        out = LandmarkResult(detected.copy(), np.ones(68), np.zeros(68, int), np.zeros((68, 3)), sim)
+        est = ScanLandmarker(model_fit=0.5, hole_mm=hole_mm, fit_expressions=None)
+        res = est.model_refine(scan, snap, out, base)
+        err[hole_mm] = np.linalg.norm(res.landmarks68 - truth, axis=1)[36:42].mean()
+    assert err[0.0] > 3.0, err
+    assert err[3.0] < 0.5 * err[0.0], err

@@ -58,7 +58,8 @@ Steps (each timed in ``LandmarkResult.timings``):
    registration, with ``fit_expressions``) and its landmark vertices are averaged with the
    detections (``model_fit`` weight, ``model_refine``); with ``fit_gate_mm`` a point's model
    weight falls off where model and detection disagree (a scan outside the model's span);
-   points no view saw are filled by the model.
+   points no view saw are filled by the model, and so are points whose model position lies
+   farther than ``hole_mm`` from the scan (over a hole: no surface to lift a detection onto).
 8. **ears**: see ``ears`` and ``ear_icp`` (3D registration of the base ear region, ECC fallback).
 
 Confidence per point in [0, 1]: from the spread over the kept views (``1 / (1 + (spread/2
@@ -238,7 +239,7 @@ class ScanLandmarker:
     """Estimator: ``fit(mesh_mm)`` -> ``LandmarkResult`` (see module docstring).
 
     Parameters are the method's knobs; none depends on a particular scan. The method landed
-    before issue 12 is ``cavity=0, geometric=None, fit_expressions=None``.
+    before issue 12 is ``cavity=0, geometric=None, fit_expressions=None, hole_mm=0``.
     """
 
     def __init__(self, n_views: int = 42, view_size: int = 256, view_upsample: int = 0, detect_size: int = 512, roll_step: float = 18.0,
@@ -251,7 +252,7 @@ class ScanLandmarker:
                  refine_rounds: int = 1, fuse: str = "weighted", eye_front_px: int = 0, keep_images: bool = True,
                  ear_method: str = "icp", ear_baseline: str | None = None, brow_prior: float = 0.5,
                  model_fit: float = 0.5, cavity: float = 2.5, cavity_alone: bool = False, geometric=GEOMETRIC,
-                 fit_gate_mm: float = 0.0, fit_expressions="no_eyes"):
+                 fit_gate_mm: float = 0.0, fit_expressions="no_eyes", hole_mm: float = 3.0):
         self.n_views = n_views
         self.view_size = view_size
         self.view_upsample = view_upsample
@@ -305,6 +306,9 @@ class ScanLandmarker:
         # weights in [0, 1]; "all": ICT's 53; "no_eyes": without the 14 eyelid/gaze shapes, which
         # on the dev sets did no better and move the lids freely); None: jawOpen only.
         self.fit_expressions = fit_expressions
+        # Model landmarks farther than this from the scan (mm) lie over a hole and keep the
+        # model's position (``model_refine``); 0: off.
+        self.hole_mm = float(hole_mm)
 
     def lift(self, res, uv):
         """``backproject.lift_landmarks`` with this estimator's eyelid setting."""
@@ -565,10 +569,21 @@ class ScanLandmarker:
             # another face shape) and the detection is kept: Cauchy weight 1 / (1 + (d / g)^2).
             dis = np.linalg.norm(model68 - np.nan_to_num(detected), axis=1)
             w = w / (1.0 + (dis / self.fit_gate_mm) ** 2)
+        hole = np.zeros(68, bool)
+        if self.hole_mm > 0:
+            # A model landmark farther than ``hole_mm`` from the scan lies over a hole (an eye the
+            # scanner missed): no detection can be lifted there (its views put it on the rim), so
+            # the model alone places it and it is not snapped onto the rim (as the ears do).
+            hole = snap_to(sim.inverse().apply(model68)).distance > self.hole_mm
+            w = np.where(hole, 1.0, w)
         # the model fills what no view saw (its confidence stays the detection's, ~0)
         blend = np.where(seen[:, None], (1.0 - w[:, None]) * np.nan_to_num(detected) + w[:, None] * model68,
                          model68)
         snap = snap_to(sim.inverse().apply(blend))
+        if hole.any():
+            snap.points[hole] = sim.inverse().apply(blend[hole])
+            out.confidence68 = np.where(hole, 0.5 * out.confidence68, out.confidence68)
+            log.info("model fit: %d landmarks over a hole keep the model's position", int(hole.sum()))
         target = base.vertices[base.landmarks68].astype(float)
         sim2, _ = robust_umeyama(snap.points[INNER51], target[INNER51])
         moved = np.linalg.norm(snap.points[seen] - out.landmarks68[seen], axis=1)
