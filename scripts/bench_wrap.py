@@ -35,7 +35,9 @@ Metrics (mm, raw-scan frame scaled to mm, so no alignment enters them):
 * ``lm_wrap`` / ``lm_stage``: mean distance of the wrapped head's iBUG landmark vertices / of the
   landmark record's points to the true landmarks (inner 51 where defined; MeshMonk's 5).
 * ``mouth``: stabilized head vs the true neutral head of the same identity (ICT sets), mean over
-  the mandible region (the jawOpen-affected vertices) and over the face.
+  the mandible region (the jawOpen-affected vertices) and over the face; Surrey expression heads:
+  distance of the stabilized mandible region (seen from the front) to the neutral Surrey surface
+  of the same identity.
 """
 from __future__ import annotations
 
@@ -138,6 +140,15 @@ class Truth:
         self.surface = ScanSurface(self.g["surface_vertices"] * mm, self.g["surface_faces"], boundary_rings=2)
         fm = np.asarray(self.g["surface_face_mask"], bool)
         self.surface_face_tri = fm[np.asarray(self.g["surface_faces"])].all(axis=1)
+        self.neutral_surface = None
+        if str(self.g.get("source")) == "surrey" and "alpha" in self.g and np.any(self.g.get("expression_weights", [])):
+            # The neutral Surrey head of the same identity, made as the true surface is (the
+            # model read from ../shared at run time, Loop-subdivided the same way).
+            from pipeline.data.sources import SurreyScanConfig, _loop, _surrey
+
+            sfm = _surrey()
+            Vn, Fn = _loop(sfm.shape(self.g["alpha"]), sfm.triangles, SurreyScanConfig().subdivisions)
+            self.neutral_surface = ScanSurface(apply(self.g["scan_from_model"], Vn) * mm, Fn, boundary_rings=2)
 
     def bumped(self, field_mm):
         """A copy whose head, surface and landmarks moved by the displacement ``field_mm``."""
@@ -292,6 +303,21 @@ def main(argv=None):
                         m.update(mouth=float(en[region].mean()), mouth_face=float(en[face].mean()),
                                  mouth_unstabilized=float(np.linalg.norm(V - truth.neutral, axis=1)[region].mean()),
                                  mouth_opening_after=sres.opening_after_mm, stabilize_seconds=time.perf_counter() - t)
+                    if getattr(truth, "neutral_surface", None) is not None:
+                        # Surrey expression heads: stabilized wrap vs the neutral Surrey surface
+                        # (distance; no vertex correspondence), mandible region seen from the front.
+                        c = res.prior
+                        ex = {k: v for k, v in c.items() if k in base.expression_names}
+                        sres = (stab.transform(res.vertices, ex, c["scale"], [c["rx"], c["ry"], c["rz"]])
+                                if stab.neutralize else stab.transform(res.vertices))
+                        ns = truth.neutral_surface
+
+                        def to_neutral(X, _ns=ns):
+                            p, tri, _ = _ns.closest(X)
+                            ok = region & visible & truth.surface_face_tri[tri] & ~_ns.on_boundary[tri]
+                            return float(np.linalg.norm(p - X, axis=1)[ok].mean())
+
+                        m.update(mouth=to_neutral(apply(to_mm, sres.vertices)), mouth_unstabilized=to_neutral(V))
                     row[mname] = m
                 if getattr(truth, "oracle_init", None) is not None:
                     # Floor of the bump rows: the new NICP schedule started from the true head
@@ -327,7 +353,7 @@ def main(argv=None):
 
 
 KEYS = ("mean", "p95", "max", "observed_mean", "observed_p95", "surface_mean", "surface_p95", "scan_p95", "lm_wrap",
-        "lm_stage", "mouth", "mouth_face", "seconds", "expression_error", "expression_spurious")
+        "lm_stage", "mouth", "mouth_face", "mouth_unstabilized", "seconds", "expression_error", "expression_spurious")
 
 
 def summarize(rows, methods, args, skipped, load_start, t_prep, t_total):
@@ -379,6 +405,23 @@ def markdown(out):
                       f"{f(v, 'max', '{:.2f}')} | {f(v, 'observed_mean')} | {f(v, 'surface_mean')} / {f(v, 'surface_p95')} | "
                       f"{f(v, 'scan_p95')} | {f(v, 'lm_wrap', '{:.2f}')} / {f(v, 'lm_stage', '{:.2f}')} | "
                       f"{f(v, 'mouth')} ({f(v, 'mouth_face')}) | {f(v, 'seconds', '{:.1f}')} |")
+    md += ["", "Targets (issue 12, deliver 4), `new` method:", ""]
+    for key, ent in out["summary"].items():
+        v = ent.get("new", {})
+        if "mean" not in v:
+            continue
+        checks = []
+        if not key.startswith("meshmonk"):
+            checks.append(f"face mean {v['mean']:.3f} <= 0.5 {'met' if v['mean'] <= 0.5 else 'NOT met'}, "
+                          f"p95 {v['p95']:.3f} <= 1.5 {'met' if v['p95'] <= 1.5 else 'NOT met'}")
+        if key.startswith(("meshmonk", "surrey")):
+            checks.append(f"scan p95 {v['scan_p95']:.3f} <= 1 {'met' if v['scan_p95'] <= 1.0 else 'NOT met'}")
+        if key.endswith("detected"):
+            checks.append(f"landmark vertices {v['lm_wrap']:.2f} vs stage {v['lm_stage']:.2f} "
+                          f"{'met' if v['lm_wrap'] <= v['lm_stage'] else 'NOT met'}")
+        if "mouth" in v:
+            checks.append(f"mouth {v['mouth']:.3f} <= 1 {'met' if v['mouth'] <= 1.0 else 'NOT met'}")
+        md.append(f"- {key}: " + "; ".join(checks))
     ex = [(k, m, v) for k, ent in out["summary"].items() for m, v in ent.items()
           if isinstance(v, dict) and "expression_error" in v and k.startswith("ict_expression |")]
     if ex:
@@ -398,10 +441,18 @@ def markdown(out):
            "landmarks (inner 51 where defined, MeshMonk's 5) of the wrapped head's landmark vertices / of the "
            "landmark record's points (0 with ground-truth landmarks). `mouth` = stabilized head vs the true neutral "
            "head of the same identity, mean over the mandible region (jawOpen-affected vertices) and over the face "
-           "(ICT sets). `landed` = identity + jawOpen prior (unbounded), NICP alpha 10, 1, jaw-closing stabilizer; "
+           "(ICT sets); surrey_expression: distance of the stabilized mandible region to the neutral Surrey surface of "
+           "the same identity (no vertex correspondence). `landed` = identity + jawOpen prior (unbounded), NICP alpha 10, 1, jaw-closing stabilizer; "
            "`new` = identity + 53 ICT expressions in [0, 1], the default NICP schedule, stabilizer removing the "
            "wrap's expression.", ""]
     return "\n".join(md)
+
+
+def rewrite_markdown(json_path, md_path):
+    """Regenerate the table from a stored wrap.json (no rerun)."""
+    from pipeline.core.io import read_json
+
+    write_text(md_path, markdown(read_json(json_path)))
 
 
 if __name__ == "__main__":
