@@ -160,6 +160,7 @@ def _status(folder: Path) -> dict:
 
 def run_chain(scan: Path, work: Path, exe: str, stages, timeout: float) -> dict:
     sid = "probe"
+    work.mkdir(parents=True, exist_ok=True)
     res = {}
     prev = None
     for stage in stages:

@@ -150,3 +150,37 @@ def test_textured_scan_keeps_texture(tmp_path):
     from pipeline.core.colour import texture_image
 
     np.testing.assert_array_equal(texture_image(out), np.asarray(img))
+
+
+def test_million_vertex_scan_cleans_like_its_normal_size(cleaned, demo_dir, tmp_path):
+    """A demo scan densified to ~1M vertices (conforming midpoint subdivision + sensor noise,
+    ``scripts/bench_scale.py``: its junk, holes, fins and duplicate vertices keep their size in mm)
+    cleans to the same quality as the normal-size scan: every defect class 0, no more components
+    or open holes than the normal-size clean keeps, the neck opening the same length."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("bench_scale", Path(__file__).parents[1] / "scripts" / "bench_scale.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    st0, _ = cleaned["s000"]
+    raw = load_mesh(demo_dir / "scans" / "s000" / "scan.obj")
+    V = np.asarray(raw.vertices) * st0.metrics["to_mm"]
+    V, F, C = bench.densify(V, raw.faces, np.asarray(raw.visual.vertex_colors), 1_000_000, 0.05,
+                            np.random.default_rng(3))
+    big = tmp_path / "big.ply"
+    trimesh.Trimesh(V, F, vertex_colors=C, process=False).export(big)
+    st = clean_one(str(big), str(tmp_path / "out"), CleanParams())
+    assert st.ok, st.reason
+    normal, after, before = st0.metrics["qa_after"], st.metrics["qa_after"], st.metrics["qa_before"]
+    assert st.metrics["n_vertices_raw"] >= 1_000_000 and st.metrics["unit"] == "mm"
+    # the densified scan had the defects to remove...
+    assert before["floating_components"] >= st0.metrics["qa_before"]["floating_components"] - 1
+    assert before["small_holes"] > 0 and before["duplicate_vertices"] > 0 and before["non_manifold_edges"] > 0
+    # ... and none is left: the same quality as at normal size
+    for k in DEFECT_CLASSES:
+        assert after[k] == 0, (k, after[k])
+    assert after["components"] <= normal["components"]
+    assert after["holes"] <= normal["holes"]
+    assert after["largest_boundary_mm"] == pytest.approx(normal["largest_boundary_mm"], rel=0.05)
+    assert st.metrics["n_vertices"] > 0.95 * st.metrics["n_vertices_raw"]  # full resolution kept

@@ -9,7 +9,8 @@ scan terms (mm), the neck-opening rule and the counting:
 4. floating components removed: those with a bounding-box diagonal below
    ``min_component_fraction`` of the largest component's;
 5. unreferenced vertices removed;
-6. small holes closed: boundary loops with a perimeter below ``max_hole_mm``; the longest
+6. small holes closed: boundary loops whose perimeter, measured at a 1 mm scale
+   (``hole_outline_mm``: the same at any sampling density), is below ``max_hole_mm``; the longest
    loop (the neck opening of a head scan) always stays open;
 7. faces oriented coherently, outward (most normals point away from the centroid).
 
@@ -56,6 +57,15 @@ def _undirected_keys(E: np.ndarray) -> np.ndarray:
     return lo.astype(np.int64) * (int(E.max()) + 1 if len(E) else 1) + hi
 
 
+def _index_array(F) -> np.ndarray:
+    """Face indices without an int64 copy when they fit int32 (half the memory of every edge
+    array at 10M faces); keys built from them are int64 (``_undirected_keys``)."""
+    F = np.asarray(F)
+    if F.dtype.kind not in "iu":
+        F = F.astype(np.int64)
+    return F
+
+
 def _unique_rows(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact duplicate rows: ``(first, inverse)`` like ``np.unique(X, axis=0, return_index=True,
     return_inverse=True)`` (groups in lexicographic order, ``first`` the lowest index of each),
@@ -82,7 +92,7 @@ def vertex_components(F: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
-    F = np.asarray(F, np.int64)
+    F = _index_array(F)
     E = _edges(F)
     A = sp.coo_matrix((np.ones(len(E), np.int8), (E[:, 0], E[:, 1])), shape=(n_vertices, n_vertices)).tocsr()
     return connected_components(A, directed=False)
@@ -113,7 +123,7 @@ def boundary_loop_stats(V: np.ndarray, F: np.ndarray, topo: dict | None = None
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
-    F = np.asarray(F, np.int64)
+    F = _index_array(F)
     if len(F) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
     Eo = _edges(F)
@@ -137,13 +147,47 @@ def boundary_loop_stats(V: np.ndarray, F: np.ndarray, topo: dict | None = None
     return bnd[on], remap[loop[on]], per[keep], n_e[keep]
 
 
+HOLE_SCALE_MM = 1.0   # boundary detail finer than this is sensor noise, not the hole's size
+
+
+def hole_outline_mm(V: np.ndarray, bnd: np.ndarray, loop: np.ndarray, per: np.ndarray,
+                    scale_mm: float = HOLE_SCALE_MM) -> np.ndarray:
+    """Perimeter of each boundary loop measured at a fixed scale: the loop is smoothed along
+    itself by ``k`` lazy random-walk steps x <- x/2 + (x_prev + x_next)/4 (a Gaussian of variance
+    k h^2 / 2 for edge length h) with k = floor(2 (scale_mm / h)^2), then its length is summed.
+    The length along the raw edges grows with the sampling density (the zigzag of sensor noise
+    along the edge), so a limit on it would leave holes of a dense scan open that the same scan
+    at normal density gets closed; with edges of ``scale_mm`` or longer (a normal-density scan)
+    k = 0 and this is the plain edge length. Sparse matrix-vector products over the boundary edges
+    only (``scipy.sparse``)."""
+    import scipy.sparse as sp
+
+    if len(bnd) == 0:
+        return per.astype(float)
+    h = float(np.median(np.linalg.norm(V[bnd[:, 0]] - V[bnd[:, 1]], axis=1)))
+    k = int(min(200, np.floor(2.0 * (scale_mm / h) ** 2))) if h > 0 else 0
+    if k == 0:
+        return per.astype(float)
+    vid, e = np.unique(bnd.ravel(), return_inverse=True)
+    e = e.reshape(-1, 2)
+    nb = len(vid)
+    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(nb, nb)).tocsr()
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    W = sp.diags(0.5 / np.maximum(deg, 1)) @ A     # half the weight spread over the neighbours
+    X = V[vid].astype(float)
+    for _ in range(k):
+        X = 0.5 * X + W @ X
+    length = np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1)
+    return np.bincount(loop, weights=length, minlength=len(per))
+
+
 def edge_topology(F: np.ndarray, n_vertices: int) -> dict:
     """Edge-based topology of a face list in one ``np.unique`` of the undirected edge keys:
     ``non_manifold_edges`` (> 2 faces), ``non_manifold_vertices`` (a manifold vertex has as many
     interior edges as faces, or two boundary edges and one interior edge fewer than faces),
     ``conflict_faces`` (faces on an interior edge both faces traverse the same way) and the
     arrays (``inv``, ``count``, unique edges ``ue``) the callers reuse."""
-    F = np.asarray(F, np.int64)
+    F = _index_array(F)
     E = _edges(F)
     base = int(E.max()) + 1 if len(E) else 1
     keys = _undirected_keys(E)
@@ -180,7 +224,7 @@ def count_defects(V: np.ndarray, F: np.ndarray, min_component_fraction: float = 
     Python loop over elements, so a 5M-vertex scan is counted in seconds.
     """
     V = np.asarray(V, float)
-    F = np.asarray(F, np.int64)
+    F = _index_array(F)
     out = {}
     first, vinv = _unique_rows(V)
     n = len(first)
@@ -215,12 +259,13 @@ def count_defects(V: np.ndarray, F: np.ndarray, min_component_fraction: float = 
     else:
         out["floating_components"] = out["components"] = 0
     manifold = good if out["non_manifold_edges"] == 0 else good[(topo["count"][topo["inv"]] <= 2).reshape(-1, 3).all(axis=1)]
-    _, _, per, _ = boundary_loop_stats(Vm, manifold, topo if manifold is good else None)
+    bnd, loop, per, _ = boundary_loop_stats(Vm, manifold, topo if manifold is good else None)
     per = per * to_mm
     out["holes"] = int(len(per))
     if max_hole_mm is not None:
         longest = per.max() if len(per) else 0.0
-        out["small_holes"] = int(((per < max_hole_mm) & (per < longest)).sum())
+        size = hole_outline_mm(Vm * to_mm, bnd, loop, per)
+        out["small_holes"] = int(((size < max_hole_mm) & (per < longest)).sum())
     out["largest_boundary_mm"] = round(float(per.max()), 1) if len(per) else 0.0
     out["inconsistent_normals"] = topo["inconsistent_normals"]
     return out
@@ -245,7 +290,7 @@ def clean_scan(path: str, params: CleanParams | None = None):
 
     params = params or CleanParams()
     raw = load_mesh(path)  # validates: names the file and the problem
-    V0, F0 = np.asarray(raw.vertices, float), np.asarray(raw.faces, np.int64)
+    V0, F0 = np.asarray(raw.vertices, float), _index_array(raw.faces)
     unit_note = None
     if params.unit:
         if params.unit not in FORCED_UNITS:
@@ -261,6 +306,9 @@ def clean_scan(path: str, params: CleanParams | None = None):
              size * to_mm)
 
     ms, colour = meshset_from(raw)
+    meta = dict(raw.metadata)
+    n_raw = (len(V0), len(F0))
+    del raw, V0, F0             # the MeshSet holds the scan now (a 5M-vertex scan: ~0.5 GB less)
     if to_mm != 1.0:
         ms.compute_matrix_from_scaling_or_normalization(axisx=to_mm, axisy=to_mm, axisz=to_mm, uniformflag=True,
                                                         freeze=True)
@@ -308,16 +356,16 @@ def clean_scan(path: str, params: CleanParams | None = None):
     after = count_defects(V, F, params.min_component_fraction, params.max_hole_mm, 1.0)
     info = {"unit": unit, "to_mm": to_mm, "size_in_file_units": size,
             "raw_to_clean": (np.diag([to_mm, to_mm, to_mm, 1.0])).tolist(),
-            "n_vertices_raw": int(len(V0)), "n_faces_raw": int(len(F0)),
+            "n_vertices_raw": int(n_raw[0]), "n_faces_raw": int(n_raw[1]),
             "n_vertices": int(len(V)), "n_faces": int(len(F)),
             "qa_before": before, "qa_after": after,
             "has_color": colour["kind"] == "vertex",
             "has_texture": colour["image"] is not None,
             "colour": colour["kind"] or "none",
-            "warnings": list(raw.metadata.get("colour_warnings", [])) + [w for w in (unit_note, head_warning) if w]}
+            "warnings": list(meta.get("colour_warnings", [])) + [w for w in (unit_note, head_warning) if w]}
     if colour["image"] is not None:
         info["texture_size"] = list(colour["image"].shape[1::-1])
-        info["texture_files"] = list(raw.metadata.get("texture_files", []))
+        info["texture_files"] = list(meta.get("texture_files", []))
         info["filled_faces_textured"] = _texture_new_faces(ms)
     return ms, info, colour
 
@@ -511,7 +559,7 @@ def _close_small_holes(ms, V, F, max_hole_mm: float, topo: dict | None = None) -
     bnd, loop, per, lens = boundary_loop_stats(V, F, topo)
     if len(per) < 2:
         return False
-    small = (per < max_hole_mm) & (per < per.max())
+    small = (hole_outline_mm(V, bnd, loop, per) < max_hole_mm) & (per < per.max())
     if not small.any():
         return False
     # pymeshlab measures hole size in edges and can restrict closing to holes touching selected
