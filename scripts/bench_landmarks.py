@@ -192,7 +192,7 @@ NOTES = """What changed (issue 12, items 3 and 5), each setting chosen on the de
   accessibility shading (`geometric.cavity_colors`, concavity `n . (p - S^k p)` at 2.5 mm) makes the
   eye fissures, lid creases, lip line and nostrils dark as in a photograph; calibrated on the base
   head shaded the same way; its views share the median with the grey ones. Surrey grey, dev (5
-  scans): detections 4.48 -> 3.60 mm, with the fit 3.47 -> 3.08 mm (cavity alone, 2.0 mm scale or
+  scans of the sets' first generator version): detections 4.48 -> 3.60 mm, with the fit 3.47 -> 3.08 mm (cavity alone, 2.0 mm scale or
   uncalibrated: no better).
 * **Geometric refinement** (`geometric.GeometricRefiner`): the cheilion (48, 54) moved to the pit of
   the integral mean-curvature estimate h_r (r = 3 mm) within 3 mm of the fused detection: Surrey grey
@@ -210,8 +210,8 @@ NOTES = """What changed (issue 12, items 3 and 5), each setting chosen on the de
   from the scan lies over a hole (an eye the scanner missed); the model alone places it and it is not
   snapped onto the rim. Dev ict_eye_hole (4 scans): 2.47, 1.87, 1.88, 2.45 -> 1.43, 1.36, 1.31, 1.58 mm;
   Surrey unchanged.
-* **Convention-offset table** (learned on ICT demo paint): kept. Surrey painted, dev (4 scans,
-  with fit / without): table 3.32 / 3.44 mm, colour-only table 3.30 / 3.41, base-head calibration
+* **Convention-offset table** (learned on ICT demo paint): kept. Surrey painted, dev (4 scans of the
+  first generator version, with fit / without): table 3.32 / 3.44 mm, colour-only table 3.30 / 3.41, base-head calibration
   3.51 / 3.89, uncalibrated 3.36 / 4.09.
 
 The older demo-only benchmark files `landmarks_seed5.*` / `landmarks_seed7.*` are kept as they were
