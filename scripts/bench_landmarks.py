@@ -31,6 +31,7 @@ import logging
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -169,17 +170,22 @@ def summarize(rows, variants) -> dict:
                     vals = [s[k] for s in ok if s.get(k) is not None]
                     if vals:
                         m[k] = float(np.mean(vals))
-            E = np.array([s["error_vectors_base"] for s in ok], float)
+            E = np.array([s["error_vectors_base"] for s in ok if "error_vectors_base" in s], float)
             if len(E) >= 2:
                 # bias = |mean error vector| per point over the scans (a convention offset shows
                 # here), spread = mean distance of the scans' error vectors to it; per group.
-                b = np.nanmean(E, axis=0)
-                bias = np.linalg.norm(b, axis=1)
-                spread = np.nanmean(np.linalg.norm(E - b[None], axis=2), axis=0)
+                with warnings.catch_warnings():   # points a source leaves undefined (NaN) stay NaN
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    b = np.nanmean(E, axis=0)
+                    bias = np.linalg.norm(b, axis=1)
+                    spread = np.nanmean(np.linalg.norm(E - b[None], axis=2), axis=0)
                 for g, sl in GROUPS.items():
                     if np.isfinite(bias[sl]).any():
                         m[f"{g}_bias_mm"] = float(np.nanmean(bias[sl]))
                         m[f"{g}_spread_mm"] = float(np.nanmean(spread[sl]))
+            if not v.endswith("/no_fit"):   # scans on which the model fit made the inner 51 worse
+                m["fit_worse_scans"] = sum(1 for r in rs if r.get(v, {}).get("ok") and r.get(f"{v}/no_fit", {}).get("ok")
+                                           and r[v]["inner51_mm"] > r[f"{v}/no_fit"]["inner51_mm"])
             out[name][v] = m
     return out
 
@@ -259,6 +265,9 @@ def markdown(summary, seed_name: str, seed: int, n: int, load: float, methods) -
         lines += ["", "Ratio new / current (inner-51 mean, with the fit): " + ", ".join(
             f"{name} {per['new']['inner51_mm'] / per['current']['inner51_mm']:.2f}" for name, per in summary.items()
             if per.get("new", {}).get("inner51_mm") and per.get("current", {}).get("inner51_mm")) + "."]
+    lines += ["", "Scans on which the model fit made inner-51 worse than the same run's detections: " + "; ".join(
+        f"{LABELS.get(m, m)} " + ", ".join(f"{name} {per[m].get('fit_worse_scans', 0)}/{per[m]['n']}"
+                                           for name, per in summary.items() if m in per) for m in methods) + "."]
     lines += ["", "Methods (ScanLandmarker parameters): " + "; ".join(f"`{m}` {METHODS[m]}" for m in methods) + "."]
     return "\n".join(lines) + "\n"
 
@@ -279,6 +288,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.markdown_only:
         res = read_json(args.markdown_only)
+        res["summary"] = summarize(res["scans"], [v for m in res["methods"] for v in (m, f"{m}/no_fit")])
         md = markdown(res["summary"], res["seed_name"], res["seed"], res["n"], res["load_average"], list(res["methods"]))
         write_text(Path(args.markdown_only).with_suffix(".md"), md)
         print(md)
