@@ -265,9 +265,15 @@ def markdown(summary, seed_name: str, seed: int, n: int, load: float, methods) -
         lines += ["", "Ratio new / current (inner-51 mean, with the fit): " + ", ".join(
             f"{name} {per['new']['inner51_mm'] / per['current']['inner51_mm']:.2f}" for name, per in summary.items()
             if per.get("new", {}).get("inner51_mm") and per.get("current", {}).get("inner51_mm")) + "."]
+    if "new" in methods:
+        met = [n for n, per in summary.items() if per.get("new", {}).get("inner51_mm", np.inf) <= TARGETS["inner51_mm"]]
+        miss = [f"{n} {per['new']['inner51_mm']:.2f}" for n, per in summary.items()
+                if per.get("new", {}).get("inner51_mm", -np.inf) > TARGETS["inner51_mm"]]
+        lines += ["", f"Target inner-51 <= {TARGETS['inner51_mm']:.1f} mm (new, with the fit): met on "
+                  f"{', '.join(met) or 'none'}; not met on {', '.join(miss) or 'none'} (mm)."]
     lines += ["", "Scans on which the model fit made inner-51 worse than the same run's detections: " + "; ".join(
         f"{LABELS.get(m, m)} " + ", ".join(f"{name} {per[m].get('fit_worse_scans', 0)}/{per[m]['n']}"
-                                           for name, per in summary.items() if m in per) for m in methods) + "."]
+                                           for name, per in summary.items() if per.get(m, {}).get("n")) for m in methods) + "."]
     lines += ["", "Methods (ScanLandmarker parameters): " + "; ".join(f"`{m}` {METHODS[m]}" for m in methods) + "."]
     return "\n".join(lines) + "\n"
 
