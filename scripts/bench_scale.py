@@ -211,7 +211,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=float, nargs="+", default=[0.1, 0.5, 1, 2, 5], help="M vertices")
     ap.add_argument("--stages", nargs="+", default=["clean", "landmarks", "wrap", "texture"])
-    ap.add_argument("--baseline-rev", default="f6733bd", help="landed clean to compare against")
+    ap.add_argument("--baseline-rev", default="d7af7d2", help="landed clean to compare against")
     ap.add_argument("--baseline-max", type=float, default=1.0, help="run the baseline clean up to this size (M)")
     ap.add_argument("--work", default="/tmp/scale/bench")
     ap.add_argument("--timeout", type=float, default=1800)

@@ -198,8 +198,8 @@ def edge_topology(F: np.ndarray, n_vertices: int) -> dict:
     k_int = np.bincount(ue[ecnt == 2].ravel(), minlength=n_vertices)
     k_bnd = np.bincount(ue[ecnt == 1].ravel(), minlength=n_vertices)
     nm_v = (deg_v > 0) & (((k_bnd == 0) & (k_int != deg_v)) | (k_bnd > 2) | ((k_bnd == 2) & (k_int != deg_v - 1)))
-    fwd = (E[:, 0] < E[:, 1]).astype(float)
-    s = np.bincount(inv, weights=fwd, minlength=len(ukeys))
+    del keys
+    s = np.bincount(inv[E[:, 0] < E[:, 1]], minlength=len(ukeys))   # half-edges running low -> high
     bad_edge = (ecnt == 2) & (s != 1)
     return {"non_manifold_edges": int((ecnt > 2).sum()), "non_manifold_vertices": int(nm_v.sum()),
             "inconsistent_normals": int(bad_edge.sum()),
@@ -230,18 +230,22 @@ def count_defects(V: np.ndarray, F: np.ndarray, min_component_fraction: float = 
     n = len(first)
     out["duplicate_vertices"] = int(len(V) - n)
     Vm = V[first]
-    Fm = vinv[F] if len(F) else F
+    Fm = (vinv.astype(np.int32) if n < 2**31 else vinv)[F] if len(F) else F   # int32: half the memory
+    del vinv
     rep = (Fm[:, 0] == Fm[:, 1]) | (Fm[:, 1] == Fm[:, 2]) | (Fm[:, 0] == Fm[:, 2])
-    area = _face_areas(V, F) * to_mm**2
-    deg = rep | (area < 1e-10)
+    deg = rep | (_face_areas(V, F) * to_mm**2 < 1e-10)
+    del rep
     out["degenerate_faces"] = int(deg.sum())
     good = Fm[~deg]
-    srt = np.sort(good, axis=1)
+    del Fm, deg
+    srt = np.sort(good, axis=1).astype(np.int64)
     # (a, b, c) -> one int64 in two steps ((a, b) pair id, then c): n**3 overflows int64 at 2M vertices
     _, pair = np.unique(srt[:, 0] * n + srt[:, 1], return_inverse=True)
     _, first_f = np.unique(pair.ravel() * n + srt[:, 2], return_index=True)
+    del srt, pair
     out["duplicate_faces"] = int(len(good) - len(first_f))
     good = good[np.sort(first_f)]
+    del first_f
     topo = edge_topology(good, n)
     out["non_manifold_edges"] = topo["non_manifold_edges"]
     out["non_manifold_vertices"] = topo["non_manifold_vertices"]
@@ -313,9 +317,10 @@ def clean_scan(path: str, params: CleanParams | None = None):
         ms.compute_matrix_from_scaling_or_normalization(axisx=to_mm, axisy=to_mm, axisz=to_mm, uniformflag=True,
                                                         freeze=True)
     repair = True
-    for _ in range(8):  # closing holes can create new small defects: repeat until clean
+    for it in range(8):  # closing holes can create new small defects: repeat until clean
         if repair:
-            _repair_elements(ms, params)
+            # the catch-all non-manifold edge repair (6 s at 2M vertices) only when a pass left one
+            _repair_elements(ms, params, catch_all=it > 0)
         V, F = _arrays(ms)
         if len(F) == 0:
             raise MeshError(path, "nothing left after removing defects")
@@ -528,7 +533,7 @@ def _remove_faces(ms, faces: np.ndarray) -> None:
 _remove_faces.calls = 0
 
 
-def _repair_elements(ms, params: CleanParams) -> None:
+def _repair_elements(ms, params: CleanParams, catch_all: bool = True) -> None:
     import pymeshlab as ml
 
     ms.meshing_remove_duplicate_vertices()
@@ -541,7 +546,8 @@ def _repair_elements(ms, params: CleanParams) -> None:
     ms.compute_selection_by_non_manifold_edges_per_face()
     if ms.current_mesh().selected_face_number():
         ms.meshing_remove_selected_faces()
-    ms.meshing_repair_non_manifold_edges(method=0)   # whatever is left (should be nothing)
+    if catch_all:  # whatever is left (should be nothing; the caller checks with edge_topology)
+        ms.meshing_repair_non_manifold_edges(method=0)
     # Non-manifold vertices (pinches): splitting them would leave coincident copies, so remove
     # them with their faces; the small hole this opens is closed next.
     ms.compute_selection_by_non_manifold_per_vertex()
