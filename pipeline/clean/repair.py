@@ -249,12 +249,16 @@ def count_defects(V: np.ndarray, F: np.ndarray, min_component_fraction: float = 
     topo = edge_topology(good, n)
     out["non_manifold_edges"] = topo["non_manifold_edges"]
     out["non_manifold_vertices"] = topo["non_manifold_vertices"]
+    out["inconsistent_normals"] = topo["inconsistent_normals"]
+    used = topo["deg_v"] > 0
+    manifold = good if out["non_manifold_edges"] == 0 else good[(topo["count"][topo["inv"]] <= 2).reshape(-1, 3).all(axis=1)]
+    bnd, loop, per, _ = boundary_loop_stats(Vm, manifold, topo if manifold is good else None)
+    del topo, manifold          # the edge arrays (~1 GB at 10M faces) before the component pass
     referenced = np.zeros(len(V), bool)
     referenced[F.ravel()] = True
     out["unreferenced_vertices"] = int((~referenced).sum())
     if len(good):
         ncomp, lab = vertex_components(good, n)
-        used = topo["deg_v"] > 0
         lo, hi = component_bounds(lab[used], Vm[used], ncomp)
         present = np.isfinite(lo[:, 0])
         diag = np.linalg.norm(hi[present] - lo[present], axis=1)
@@ -262,8 +266,6 @@ def count_defects(V: np.ndarray, F: np.ndarray, min_component_fraction: float = 
         out["components"] = int(present.sum())
     else:
         out["floating_components"] = out["components"] = 0
-    manifold = good if out["non_manifold_edges"] == 0 else good[(topo["count"][topo["inv"]] <= 2).reshape(-1, 3).all(axis=1)]
-    bnd, loop, per, _ = boundary_loop_stats(Vm, manifold, topo if manifold is good else None)
     per = per * to_mm
     out["holes"] = int(len(per))
     if max_hole_mm is not None:
@@ -271,7 +273,6 @@ def count_defects(V: np.ndarray, F: np.ndarray, min_component_fraction: float = 
         size = hole_outline_mm(Vm * to_mm, bnd, loop, per)
         out["small_holes"] = int(((size < max_hole_mm) & (per < longest)).sum())
     out["largest_boundary_mm"] = round(float(per.max()), 1) if len(per) else 0.0
-    out["inconsistent_normals"] = topo["inconsistent_normals"]
     return out
 
 
@@ -324,14 +325,17 @@ def clean_scan(path: str, params: CleanParams | None = None):
         V, F = _arrays(ms)
         if len(F) == 0:
             raise MeshError(path, "nothing left after removing defects")
+        topo = None             # one set of edge arrays alive at a time (~1 GB at 10M faces)
         topo = edge_topology(F, len(V))
         closed = _close_small_holes(ms, V, F, params.max_hole_mm, topo)
         if closed:
+            topo = None
             F = _arrays(ms)[1]
             topo = edge_topology(F, len(V))
         conflicts = topo["conflict_faces"]
         if len(conflicts):
             ms.meshing_re_orient_faces_coherently()
+            topo = None
             F = _arrays(ms)[1]
             topo = edge_topology(F, len(V))
             conflicts = topo["conflict_faces"]
@@ -351,6 +355,7 @@ def clean_scan(path: str, params: CleanParams | None = None):
         # Hole filling (ear cutting on the loop's own vertices) adds no vertex, component or
         # non-manifold element (just checked): the next pass only looks for holes left open.
         repair = False
+    del topo, conflicts, V, F
     V, F = _arrays(ms)
     head_warning = _several_heads(ms, V, F, path, params.multiple_heads)
     if head_warning:
