@@ -90,6 +90,9 @@ def error_line(stage: str, exc: BaseException) -> str:
 def _terminate(signum, frame):  # noqa: ARG001
     # SIGTERM (Snakemake cancelling a job, a SLURM time limit) unwinds like Ctrl-C, so every
     # atomic writer's `finally` removes its temp file.
+    from .core.status import TERMINATING
+
+    TERMINATING.set()
     raise KeyboardInterrupt
 
 
@@ -111,6 +114,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"scan3dmm {args.stage}: error: {exc}", file=sys.stderr)
         return 1
     except Exception as exc:  # noqa: BLE001 - one-line reason, non-zero exit
+        from .core.status import TERMINATING
+
+        if TERMINATING.is_set():
+            print(f"scan3dmm {args.stage}: interrupted", file=sys.stderr)
+            return 130
         from .core.status import one_line
 
         logging.getLogger("scan3dmm").debug("traceback", exc_info=True)

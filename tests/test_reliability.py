@@ -135,7 +135,10 @@ def test_group_without_validation_heads_binds(tmp_path, n, n_val):
     assert (meas / "binding.npz").is_file() and "<table" in (meas / "report.html").read_text()
 
 
-def test_sigterm_leaves_no_temp_files(tmp_path):
+@pytest.mark.parametrize("delay", [0.0, 0.5, 2.0])
+def test_sigterm_leaves_no_temp_files(tmp_path, delay):
+    """At any moment (also while a native module is being imported, where the interrupt surfaces
+    as an ImportError): exit 130, no temp file, and no failure record for the interrupted scan."""
     out = tmp_path / "demo"
     env = dict(os.environ, PYOPENGL_PLATFORM="egl")
     p = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "demo-data", "--out", str(out), "--n", "1", "-q"],
@@ -143,7 +146,7 @@ def test_sigterm_leaves_no_temp_files(tmp_path):
     t0 = time.perf_counter()
     while not out.exists() and p.poll() is None and time.perf_counter() - t0 < 60:
         time.sleep(0.1)   # the stage has started once its output folder exists
-    time.sleep(0.5)
+    time.sleep(delay)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=60)
     if p.returncode == 0:
@@ -151,6 +154,8 @@ def test_sigterm_leaves_no_temp_files(tmp_path):
     assert p.returncode == 130 and "interrupted" in err, err[-2000:]
     hidden = [f for f in out.rglob(".*") if f.is_file()] if out.exists() else []
     assert hidden == []
+    failed = [r for r in out.rglob("status.json") if read_json(r).get("ok") is False] if out.exists() else []
+    assert failed == [], [read_json(r)["reason"] for r in failed]
 
 
 def test_qa_summary_lists_group_records(tmp_path):

@@ -13,6 +13,7 @@ receives a failed upstream record fails alone with ``upstream <stage> failed for
 from __future__ import annotations
 
 import logging
+import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -101,6 +102,10 @@ def one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
+# Set by the CLI's SIGTERM handler: an exception raised while terminating (a KeyboardInterrupt
+# turned into ImportError by a native module being imported) is an interruption, not a failure.
+TERMINATING = threading.Event()
+
 OUTPUTS_MANIFEST = ".outputs.json"   # the files the last run wrote (Snakemake may delete status.json)
 
 
@@ -184,6 +189,8 @@ def run_stage(stage: str, scan: str, out_dir: str | Path, fn: Callable[[StageSta
     try:
         fn(st)
     except Exception as exc:  # noqa: BLE001 - every failure becomes a record
+        if TERMINATING.is_set():   # interrupted, not failed: no record, the rerun redoes the scan
+            raise KeyboardInterrupt from exc
         st.ok = False
         st.reason = one_line(exc)
         log.error("%s %s failed: %s", stage, scan, st.reason)
