@@ -570,3 +570,31 @@ def test_model_fit_places_landmarks_over_a_hole_from_the_model():
         err[hole_mm] = np.linalg.norm(res.landmarks68 - truth, axis=1)[36:42].mean()
     assert err[0.0] > 3.0, err
     assert err[3.0] < 0.5 * err[0.0], err
+
+
+def test_cavity_and_hole_settings_reach_the_landmarker(tmp_path, monkeypatch):
+    """config landmarks.cavity_mm / hole_mm -> the rule's flags -> ScanLandmarker's parameters."""
+    import subprocess
+    import sys
+
+    from pathlib import Path
+
+    import pipeline.landmarks.cli as lcli
+    from pipeline.cli import main
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"out: {tmp_path / 'out'}\ninput:\n  demo:\n    n_scans: 1\nlandmarks:\n  cavity_mm: 0\n  hole_mm: 4.5\n")
+    r = subprocess.run([sys.executable, "-m", "snakemake", "-n", "-p", str(tmp_path / "out" / "landmarks" / "s000" / "status.json"),
+                        "--snakefile", str(root / "Snakefile"), "--directory", str(root), "--cores", "1",
+                        "--configfile", str(cfg)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "--cavity-mm 0 --hole-mm 4.5" in r.stdout
+    seen = {}
+    monkeypatch.setattr(lcli, "landmarks_one", lambda scan, out, **kw: seen.update(kw))
+    assert main(["landmarks", "scan.ply", "--out", str(tmp_path / "lm"), "--cavity-mm", "0", "--hole-mm", "4.5"]) == 0
+    assert seen["cavity"] == 0.0 and seen["hole_mm"] == 4.5
+    from pipeline.landmarks.landmarker import ScanLandmarker
+
+    lm = ScanLandmarker(cavity=seen["cavity"], hole_mm=seen["hole_mm"])
+    assert lm.cavity == 0.0 and lm.hole_mm == 4.5

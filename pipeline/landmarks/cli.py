@@ -136,7 +136,7 @@ def _run(args) -> int:
     with one_blas_thread():
         landmarks_one(args.scan, args.out, record_failure=args.record_failure, scan_id=args.id,
                       n_views=args.views, ears=not args.no_ears, ear_method=args.ear_method,
-                      model_fit=args.model_fit)
+                      model_fit=args.model_fit, cavity=args.cavity_mm, hole_mm=args.hole_mm)
     return 0
 
 
@@ -158,6 +158,12 @@ def register(sub) -> None:
     p.add_argument("--model-fit", type=float, default=0.5, metavar="W",
                    help="weight of the base model fitted to the aligned scan against the detections "
                         "(default 0.5; 0: detections only)")
+    p.add_argument("--cavity-mm", type=float, default=2.5, metavar="R",
+                   help="untextured scans: also render the scan shaded by its concavity at this scale, so lid "
+                        "creases and the lip line show (default 2.5 mm; 0: grey renders only)")
+    p.add_argument("--hole-mm", type=float, default=3.0, metavar="D",
+                   help="a model-fitted landmark farther than this from the scan lies over a hole and keeps the "
+                        "model's position (default 3 mm; 0: always snapped onto the scan)")
     p.add_argument("--no-ears", action="store_true", help="skip the ear landmarks")
     p.add_argument("--ear-method", choices=("icp", "ecc"), default="icp",
                    help="icp: 3D registration of the base ear region, ECC fallback (default); ecc: 2D ECC only")

@@ -14,11 +14,14 @@ rule landmarks:
         ears="" if config["landmarks"]["ears"] else "--no-ears",
         ear_method=config["landmarks"].get("ear_method", "icp"),
         model_fit=config["landmarks"].get("model_fit", 0.5),
+        cavity=config["landmarks"].get("cavity_mm", 2.5),
+        hole=config["landmarks"].get("hole_mm", 3.0),
     log:
         os.path.join(LOGS, "landmarks", "{scan}.log"),
     shell:
         "scan3dmm landmarks {input} --out {params.out} --id {wildcards.scan} --views {params.views} "
-        "{params.ears} --ear-method {params.ear_method} --model-fit {params.model_fit} --record-failure -q > {log} 2>&1"
+        "{params.ears} --ear-method {params.ear_method} --model-fit {params.model_fit} --cavity-mm {params.cavity} "
+        "--hole-mm {params.hole} --record-failure -q > {log} 2>&1"
 
 
 rule landmarks_report:
