@@ -40,22 +40,13 @@ N_FACES = 20000
 
 def bake_vertex_colours(W, F, C, size, face_sel=None, pad=4):
     """Texture whose texels interpolate the vertex colours of the face covering them."""
-    import cv2
-
-    from pipeline.wrap.texture import rasterize_uv
+    from pipeline.wrap.texture import pad_charts, rasterize_uv
 
     sel = np.arange(len(F)) if face_sel is None else np.where(face_sel)[0]
     tri, ys, xs, bary = rasterize_uv(W[sel].reshape(-1, 2), np.arange(len(sel) * 3).reshape(-1, 3), size)
     img = np.zeros((size, size, 3), np.uint8)
     img[ys, xs] = np.clip(np.round(np.einsum("ij,ijk->ik", bary, C[F[sel][tri[ys, xs]]])), 0, 255)
-    filled = tri >= 0
-    k = np.ones((3, 3), np.uint8)
-    for _ in range(pad):
-        grown = cv2.dilate(img, k)
-        ring = cv2.dilate(filled.astype(np.uint8), k).astype(bool) & ~filled
-        img[ring] = grown[ring]
-        filled |= ring
-    return img
+    return pad_charts(img, tri >= 0, pad)
 
 
 def write_blender_obj(path: Path, V, F, W, mats, images, map_opts=None, abs_paths=False):

@@ -57,6 +57,21 @@ def _scan_colors(mesh, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
     return sample(mesh, tri, bary)
 
 
+def pad_charts(img: np.ndarray, filled: np.ndarray, padding: int) -> np.ndarray:
+    """Pad the UV charts outward (a gutter of ``padding`` texels) by repeated 3x3 dilation of the
+    filled texels, so bilinear lookups and mipmaps at a chart's edge do not read background."""
+    import cv2
+
+    filled = np.asarray(filled, bool).copy()
+    kernel = np.ones((3, 3), np.uint8)
+    for _ in range(padding):
+        grown = cv2.dilate(img, kernel)
+        ring = cv2.dilate(filled.astype(np.uint8), kernel).astype(bool) & ~filled
+        img[ring] = grown[ring]
+        filled |= ring
+    return img
+
+
 def bake_texture(wrapped_vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, faces_uv: np.ndarray,
                  scan_mesh, size: int = 1024, max_distance_mm: float = 3.0, padding: int = 8):
     """Bake ``scan_mesh``'s colour (same frame as ``wrapped_vertices``) into the base UV layout.
@@ -87,14 +102,7 @@ def bake_texture(wrapped_vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray
     hole[ys[~ok], xs[~ok]] = 255
     if hole.any():  # scan holes inside the charts: fill from surrounding colour
         img = cv2.inpaint(img, hole, 5, cv2.INPAINT_TELEA)
-    # Pad the charts outward (gutter) by repeated dilation of the filled texels.
-    filled = chart.copy()
-    kernel = np.ones((3, 3), np.uint8)
-    for _ in range(padding):
-        grown = cv2.dilate(img, kernel)
-        ring = cv2.dilate(filled.astype(np.uint8), kernel).astype(bool) & ~filled
-        img[ring] = grown[ring]
-        filled |= ring
+    img = pad_charts(img, chart, padding)
     stats = {"texture_size": size, "chart_texels": int(chart.sum()), "scan_coverage": float(ok.mean())}
     log.info("texture: %dx%d, %.1f%% of chart texels from the scan", size, size, 100 * ok.mean())
     return img, stats
