@@ -93,12 +93,12 @@ THUMBNAIL_FACES = 300_000
 
 def _thumbnail_mesh(tm):
     """The mesh the 192-px thumbnail is rendered from: vertex-coloured scans above
-    ``THUMBNAIL_FACES`` faces are vertex-clustered (``landmarks.landmarker.cluster_decimate``) with a
+    ``THUMBNAIL_FACES`` faces are vertex-clustered (``core.geometry.cluster_decimate``) with a
     cell of sqrt(area / THUMBNAIL_FACES) (~2 faces per cell): a thumbnail pixel covers ~2 mm, and
     the render of a 10M-face scan costs seconds and a GPU-side copy for nothing."""
     if len(tm.faces) <= THUMBNAIL_FACES or "uv" in tm.metadata:
         return tm
-    from ..landmarks.landmarker import cluster_decimate
+    from ..core.geometry import cluster_decimate
 
     return cluster_decimate(tm, float(np.sqrt(tm.area / THUMBNAIL_FACES)))
 
