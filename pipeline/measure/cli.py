@@ -166,9 +166,9 @@ def holdout_split(scans: list[str], fraction: float = 0.2, min_train: int = 3) -
 def run_bind(args: argparse.Namespace) -> int:
     from ..core.status import run_stage
 
-    from ..model.cli import _group_of
+    from ..model.model import group_of
 
-    group = args.group or _group_of(args.model)
+    group = args.group or group_of(args.model)
     run_stage("measure", group, args.out, lambda st: _bind(args, st, group), record_failure=args.record_failure)
     return 0
 

@@ -56,10 +56,10 @@ def run_export(args: argparse.Namespace) -> int:
     from ..core.base_model import load_base
     from ..core.status import run_stage
     from .export import export_gltf
-    from .model import load_model
+    from .model import group_of, load_model
 
     out = Path(args.out)
-    name = _group_of(args.model)
+    name = group_of(args.model)
 
     def fn(st):
         model = load_model(args.model)
@@ -72,14 +72,6 @@ def run_export(args: argparse.Namespace) -> int:
 
     run_stage("export-model", name, out, fn, args.record_failure)
     return 0
-
-
-def _group_of(model_input: str) -> str:
-    """The group a model input stands for: a record's ``scan`` field, else the model's folder."""
-    from ..core.status import scan_id_of
-
-    p = Path(model_input)
-    return scan_id_of(p) if (p.is_dir() or p.name == "status.json") else p.parent.name
 
 
 def _relative(path: Path, folder: Path) -> str:

@@ -90,6 +90,15 @@ def model_path_of(path: str | Path) -> Path:
     return path
 
 
+def group_of(model_input: str | Path) -> str:
+    """The group a model input stands for: a build-model record's ``scan`` field, else the model
+    file's folder name."""
+    from ..core.status import scan_id_of
+
+    p = Path(model_input)
+    return scan_id_of(p) if (p.is_dir() or p.name == "status.json") else p.parent.name
+
+
 def load_model(path: str | Path) -> PartBasedModel:
     """Load a model file (``model.npz``) or the model a build-model record names."""
     path = model_path_of(path)
