@@ -2,7 +2,11 @@
 animation-ready GLB (``DIR/head.glb``: baked texture, ICT's interior fitted to it, ICT's 53
 expressions by deformation transfer as morph targets; contract in ``pipeline/export/README.md``)
 and ``DIR/status.json`` (stage ``export-head``; metrics: per-expression inverted triangles, lid and
-lip closure, the glTF validator's summary)."""
+lip closure, the glTF validator's summary).
+
+``scan3dmm export-model MODEL [--binding BINDING] --out DIR``: a group's part-based model as GLB
+(``--glb``, default ``DIR/model.glb``: one morph target per eigenvector and per selected
+measurement; ``pipeline/export/model_glb.py``) and ``DIR/status.json`` (stage ``export-model``)."""
 from __future__ import annotations
 
 import argparse
@@ -25,6 +29,41 @@ def register(subparsers) -> None:
     add_common(p)
     p.set_defaults(func=run_export_head)
 
+    e = subparsers.add_parser("export-model", help="export a model as GLB with one morph target per eigenvector")
+    e.add_argument("model", help="model.npz written by build-model, or its status.json / folder")
+    e.add_argument("--max-per-part", type=int, default=None, help="export at most this many modes per part")
+    e.add_argument("--glb", default=None, help="where to write the GLB (default DIR/model.glb)")
+    e.add_argument("--binding", default=None, help="measurement binding (binding.npz or the bind-measurements "
+                                                   "status.json / folder): adds the measurement sliders")
+    add_common(e)
+    e.set_defaults(func=run_export_model)
+
+
+def run_export_model(args: argparse.Namespace) -> int:
+    import os
+
+    from ..face.base_model import load_base
+    from ..core.status import run_stage
+    from ..model.model import group_of, load_model
+    from .model_glb import export_gltf
+
+    out = Path(args.out)
+    name = group_of(args.model)
+
+    def fn(st):
+        model = load_model(args.model)
+        base = load_base()
+        extra = {}
+        path = export_gltf(model, Path(args.glb) if args.glb else out / "model.glb", uv=base.uv,
+                           faces_uv=base.faces_uv, max_per_part=args.max_per_part, binding=args.binding, metrics=extra)
+        st.outputs = {"glb": os.path.relpath(Path(path).resolve(), out.resolve())}
+        st.metrics = {"morph_targets": int(sum(min(k, args.max_per_part or k) for k in model.n_eigenvectors)),
+                      "bytes": path.stat().st_size}
+        st.metrics.update(extra)
+
+    run_stage("export-model", name, out, fn, args.record_failure)
+    return 0
+
 
 def _texture_png(path: str | None) -> tuple[bytes | None, str]:
     """PNG bytes of the baked texture, and why there is none."""
@@ -40,7 +79,7 @@ def _texture_png(path: str | None) -> tuple[bytes | None, str]:
 
 
 def run_export_head(args: argparse.Namespace) -> int:
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from ..core.io import load_mesh
     from ..core.status import require_ok, run_stage, scan_id_of
     from ..core.threads import one_blas_thread

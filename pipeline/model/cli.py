@@ -6,7 +6,7 @@ failed records are skipped and listed. Writes the model file (``--model``, defau
 ``DIR/selection.csv`` and ``DIR/status.json`` (stage ``model``, scan = the group; its
 ``outputs["model"]`` is the model path relative to DIR).
 
-export-model: GLB (``--glb``, default ``DIR/model.glb``) and ``DIR/status.json``.
+export-model: in ``pipeline/export/cli.py``.
 """
 from __future__ import annotations
 
@@ -39,43 +39,10 @@ def register(subparsers) -> None:
     add_common(p)
     p.set_defaults(func=run_build)
 
-    e = subparsers.add_parser("export-model", help="export a model as GLB with one morph target per eigenvector")
-    e.add_argument("model", help="model.npz written by build-model, or its status.json / folder")
-    e.add_argument("--max-per-part", type=int, default=None, help="export at most this many modes per part")
-    e.add_argument("--glb", default=None, help="where to write the GLB (default DIR/model.glb)")
-    e.add_argument("--binding", default=None, help="measurement binding (binding.npz or the bind-measurements "
-                                                   "status.json / folder): adds the measurement sliders")
-    add_common(e)
-    e.set_defaults(func=run_export)
-
     q = subparsers.add_parser("model-parts", help="make the part label file (eyes, nose, mouth, ears, mask; rings)")
     q.add_argument("--no-preview", action="store_true")
     add_common(q)
     q.set_defaults(func=run_parts)
-
-
-def run_export(args: argparse.Namespace) -> int:
-    from ..core.base_model import load_base
-    from ..core.status import run_stage
-    from .export import export_gltf
-    from .model import group_of, load_model
-
-    out = Path(args.out)
-    name = group_of(args.model)
-
-    def fn(st):
-        model = load_model(args.model)
-        base = load_base()
-        extra = {}
-        path = export_gltf(model, Path(args.glb) if args.glb else out / "model.glb", uv=base.uv,
-                           faces_uv=base.faces_uv, max_per_part=args.max_per_part, binding=args.binding, metrics=extra)
-        st.outputs = {"glb": _relative(path, out)}
-        st.metrics = {"morph_targets": int(sum(min(k, args.max_per_part or k) for k in model.n_eigenvectors)),
-                      "bytes": path.stat().st_size}
-        st.metrics.update(extra)
-
-    run_stage("export-model", name, out, fn, args.record_failure)
-    return 0
 
 
 def _relative(path: Path, folder: Path) -> str:
@@ -86,7 +53,7 @@ def _relative(path: Path, folder: Path) -> str:
 
 
 def run_parts(args: argparse.Namespace) -> int:
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from ..core.io import write_bytes
     from ..core.report import encode_png
     from .parts import make_parts, part_colors
@@ -111,7 +78,7 @@ def run_build(args: argparse.Namespace) -> int:
 def _build(args, st) -> None:
     import pandas as pd
 
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from ..core.io import write_text
     from ..core.status import StageError
     from .build import BuildParams, blend_record, build_model, load_heads

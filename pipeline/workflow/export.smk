@@ -30,7 +30,7 @@ if has_rule("stabilize") and has_rule("texture"):
 # Engine export of each group's model (moved here from model.smk: it needs the measurement binding):
 #   export_model: {MODELS_DIR}/{group}/model.glb (+ model.measurements.json), one morph target per
 #                 eigenvector (+1 sigma, exact blended shape per mode) and per selected measurement and
-#                 edit mode (the linear edit per unit; pipeline/model/export.py)
+#                 edit mode (the linear edit per unit; pipeline/export/model_glb.py)
 #                 -> {OUT}/model/{group}/export/status.json (the record; slider errors, validator summary)
 if has_rule("build_model"):
 

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.io import write_json
-from ..export.gltf import Material, MeshNode, Primitive, split_by_uv, write_glb
+from .gltf import Material, MeshNode, Primitive, split_by_uv, write_glb
 
 log = logging.getLogger("scan3dmm.model")
 MODES = (("local", False), ("global", False), ("local", True), ("global", True))
@@ -184,12 +184,7 @@ def export_gltf(model, path: str | Path, uv: np.ndarray | None = None, faces_uv:
     if why and metrics is not None:
         metrics["sliders_missing"] = why
     if binding is not None:
-        try:
-            mnames, mdeltas, mextras, modes, first, errors = measurement_targets(model, binding, exact_error)
-        except ImportError as exc:   # the measurement stage is not part of this install
-            mnames, why = [], f"measurement stage unavailable ({exc})"
-            if metrics is not None:
-                metrics["sliders_missing"] = why
+        mnames, mdeltas, mextras, modes, first, errors = measurement_targets(model, binding, exact_error)
         if len(mnames):
             names, extras = names + mnames, extras + mextras
             deltas = np.concatenate([deltas, mdeltas]) if len(deltas) else mdeltas
@@ -201,7 +196,7 @@ def export_gltf(model, path: str | Path, uv: np.ndarray | None = None, faces_uv:
                 metrics["slider_error"] = errors
                 metrics["measurement_targets"] = len(mnames)
                 metrics["measurement_modes"] = modes
-    from ..core.geometry import vertex_normals
+    from ..geometry.topology import vertex_normals
 
     N0 = vertex_normals(mean, faces)
     TN = np.stack([vertex_normals(mean + d, faces) - N0 for d in deltas]) if len(deltas) else None
