@@ -4,7 +4,7 @@ The package reads its base head, parts, expressions, measurement definitions and
 MakeHuman rig from ``models/`` (tracked at the repository root, beside the Snakefile, so a clone
 runs the workflow as is). A plain ``pip install .`` copies ``models/base/`` and
 ``models/vendor/makehuman/`` into the built package as ``pipeline/_models/``;
-``pipeline.core.base_model.MODELS_DIR`` resolves to that copy when present and to the
+``pipeline.face.base_model.MODELS_DIR`` resolves to that copy when present and to the
 repository's ``models/`` otherwise (clone, editable install). Everything else is in pyproject.toml.
 """
 from pathlib import Path

@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from pipeline.core.base_model import LANDMARK_GROUPS, load_base  # noqa: E402
+from pipeline.face.base_model import LANDMARK_GROUPS, load_base  # noqa: E402
 from pipeline.core.threads import one_blas_thread  # noqa: E402
 from pipeline.data.sources import DEV_SEED, REPORT_SEED  # noqa: E402
 from pipeline.export.head import combined  # noqa: E402

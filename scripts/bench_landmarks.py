@@ -131,7 +131,7 @@ def ict_convention_floor(truth) -> np.ndarray | None:
     Scored against the source's own landmarks this is the convention difference between ICT's
     landmark vertices and the source's (Surrey: its iBUG-68 vertex map): the error a perfect
     ICT-convention landmarker would still have. None for ICT scans (0 by construction)."""
-    from pipeline.core.base_model import INNER51, load_base
+    from pipeline.face.base_model import INNER51, load_base
     from pipeline.landmarks.align import umeyama
     from pipeline.face.surface import ScanSurface
     from pipeline.face.prior import fit_shape_prior

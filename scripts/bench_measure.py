@@ -31,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from pipeline.core.base_model import load_base  # noqa: E402
+from pipeline.face.base_model import load_base  # noqa: E402
 from pipeline.core.io import write_bytes, write_json, write_text  # noqa: E402
 from pipeline.core.report import figure_png  # noqa: E402
 from pipeline.data.sources import DEV_SEED, REPORT_SEED  # noqa: E402

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core.base_model import load_base
+from pipeline.face.base_model import load_base
 from pipeline.core.io import write_json, write_text
 from pipeline.model import evaluate as ev
 from pipeline.model.baselines import align_global

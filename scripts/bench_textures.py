@@ -119,7 +119,7 @@ def lowpoly_textured(clean_ply: Path, out: Path, n_faces: int) -> Path:
 
 
 def inner51_errors(P: np.ndarray, truth: np.ndarray) -> dict:
-    from pipeline.core.base_model import INNER51
+    from pipeline.face.base_model import INNER51
 
     d = np.linalg.norm(P - truth, axis=1)
     row = {"inner51_mm": float(np.nanmean(d[INNER51]))}
@@ -130,7 +130,7 @@ def inner51_errors(P: np.ndarray, truth: np.ndarray) -> dict:
 
 def run(seed: int, n_scans: int, n_faces: int, work: Path, model_fit: float) -> dict:
     import pipeline.landmarks.landmarker as lmk
-    from pipeline.core.base_model import load_base
+    from pipeline.face.base_model import load_base
     from pipeline.core.colour import colour_kind
     from pipeline.core.io import load_mesh
     from pipeline.data.cli import ensure_clean_scans

@@ -60,8 +60,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pipeline.core.base_model import INNER51, load_base  # noqa: E402
-from pipeline.core.geometry import vertex_normals  # noqa: E402
+from pipeline.face.base_model import INNER51, load_base  # noqa: E402
+from pipeline.geometry.topology import vertex_normals  # noqa: E402
 from pipeline.core.io import load_mesh, write_json, write_text  # noqa: E402
 from pipeline.core.status import read_status  # noqa: E402
 from pipeline.face.surface import ScanSurface  # noqa: E402

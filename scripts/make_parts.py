@@ -27,7 +27,7 @@ def main() -> None:
     if args.preview:
         from pipeline.core.report import encode_png
         from pipeline.model.views import colored_views
-        from pipeline.core.base_model import load_base
+        from pipeline.face.base_model import load_base
 
         img = colored_views(load_base().vertices, load_base().faces, part_colors(parts))
         open(args.preview, "wb").write(encode_png(img))

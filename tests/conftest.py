@@ -12,7 +12,7 @@ import pytest  # noqa: E402
 @pytest.fixture(scope="session")
 def base():
     """The base head (ICT face + head/neck, mm). test_rig.py's ``base`` is the MakeHuman rig."""
-    from pipeline.core.base_model import load_base
+    from pipeline.face.base_model import load_base
 
     return load_base()
 

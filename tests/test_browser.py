@@ -146,7 +146,7 @@ def test_editor_loads_and_slider_changes_pixels(browser):
 def _measured_download(path: Path, group_dir: Path, mm: bool):
     """Measurements (pipeline/measure) of a downloaded head, mapped back to base topology
     through the model GLB's vertex order."""
-    from pipeline.core.base_model import load_base
+    from pipeline.face.base_model import load_base
     from pipeline.editor.build import base_topology, glb_base_ids, read_glb_mesh
     from pipeline.measure.definitions import load_measurements
 

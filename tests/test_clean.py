@@ -12,7 +12,7 @@ import trimesh
 from pipeline.clean import count_defects, detect_unit
 from pipeline.clean.cli import clean_one
 from pipeline.clean.repair import CleanParams
-from pipeline.core.base_model import load_base
+from pipeline.face.base_model import load_base
 from pipeline.core.io import MeshError, load_mesh
 from pipeline.core.status import read_status
 

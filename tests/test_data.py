@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 import trimesh
 
-from pipeline.core.base_model import load_base
+from pipeline.face.base_model import load_base
 from pipeline.core.io import load_mesh
 from pipeline.geometry.closest import closest_points   # open3d BVH: 0.7 s CPU per scan (trimesh's closest_point ~10 s)
 from pipeline.geometry.topology import components, vertex_adjacency
@@ -95,7 +95,7 @@ def test_open_mouth_fraction():
 
 def test_eyes_have_an_iris_facing_forward():
     """The demo eyeballs show pupil and iris on the gaze axis (+z), sclera elsewhere."""
-    from pipeline.core.base_model import load_demo_extras
+    from pipeline.face.base_model import load_demo_extras
     from pipeline.data.synth import paint_eyes
 
     ex = load_demo_extras()

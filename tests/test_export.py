@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.core.base_model import load_base
+from pipeline.face.base_model import load_base
 from pipeline.export.transfer import DeformationTransfer, deformation_gradients, inverted_triangles
 
 SHAPES = ["jawOpen", "mouthClose", "eyeBlink_L", "browInnerUp_R", "mouthSmile_L"]

@@ -58,7 +58,7 @@ def test_wheel_ships_the_model_data(installed):
         assert (shipped / rel).read_bytes() == (ROOT / "models" / rel).read_bytes(), rel
     assert (target / "pipeline" / "workflow" / "clean.smk").is_file()
     # the installed package, not the clone, is what Python imports
-    probe = ("import pipeline, pipeline.core.base_model as b, pipeline.model.parts as p, "
+    probe = ("import pipeline, pipeline.face.base_model as b, pipeline.model.parts as p, "
              "pipeline.rig.makehuman as m, pipeline.measure.definitions as d; "
              "print(pipeline.__file__, b.MODELS_DIR, p.PARTS_FILE, m.VENDOR, d.DEFINITIONS_FILE, sep='\\n')")
     out = subprocess.run([sys.executable, "-c", probe], cwd=target.parent, env=env, capture_output=True,

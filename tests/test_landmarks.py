@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.core.base_model import INNER51, JAW, load_base
+from pipeline.face.base_model import INNER51, JAW, load_base
 from pipeline.core.render import MeshRenderer, look_at
 from pipeline.core.status import StageError
 from pipeline.landmarks.align import Similarity, robust_umeyama, umeyama
@@ -285,7 +285,7 @@ def _other_head(seed: int = 7):
 
 
 def test_ear_icp_recovers_ears_of_another_head():
-    from pipeline.core.geometry import vertex_normals
+    from pipeline.geometry.topology import vertex_normals
     from pipeline.landmarks.ear_icp import EarICP
 
     base, Q, F, truth = _other_head()
@@ -301,7 +301,7 @@ def test_ear_icp_recovers_ears_of_another_head():
 
 
 def test_ear_icp_declines_a_scan_without_ears():
-    from pipeline.core.geometry import vertex_normals
+    from pipeline.geometry.topology import vertex_normals
     from pipeline.landmarks.ear_icp import EarICP
 
     base, Q, F, truth = _other_head()

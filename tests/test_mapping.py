@@ -417,7 +417,7 @@ def test_visible_face_region_is_deterministic_and_keeps_the_landmarks():
     import subprocess
     import sys
 
-    from pipeline.core.base_model import load_base
+    from pipeline.face.base_model import load_base
     from pipeline.mapping import synthetic
 
     first = synthetic.visible_face_mask().copy()

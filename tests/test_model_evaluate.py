@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.core.base_model import load_base
+from pipeline.face.base_model import load_base
 from pipeline.model import evaluate as ev
 from pipeline.geometry.rigid import align_to, apply, random_rigid
 from pipeline.model.baselines import GlobalPCA, align_global

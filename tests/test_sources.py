@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.core.base_model import INNER51, load_base
+from pipeline.face.base_model import INNER51, load_base
 from pipeline.core.io import load_mesh
 from pipeline.data.sources import (DEV_SEED, EVAL_SETS, REPORT_SEED, ROOT, _closest_on, load_ground_truth,
                                    make_eval_set, set_available)

@@ -296,7 +296,7 @@ def _cli(*args):
 
 def _bake_error(chain: Path, truth, n=4000):
     """Texture stage output vs the truth colours, face region of the base head, base frame."""
-    from pipeline.core.base_model import load_base
+    from pipeline.face.base_model import load_base
 
     pts, col = _interior_points(truth, n, seed=2)
     M = np.asarray(json.loads((chain / "B" / "landmarks.json").read_text())["raw_to_base"], float)

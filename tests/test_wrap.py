@@ -62,7 +62,7 @@ def test_nicp_alone_follows_a_head_outside_the_prior_span(base):
     GV0 = _identity(base, 21, 0.5)
     rng = np.random.default_rng(4)
     fm = base.face_mask
-    from pipeline.core.geometry import vertex_normals
+    from pipeline.geometry.topology import vertex_normals
 
     k = np.flatnonzero(fm)[rng.choice(fm.sum(), 8, replace=False)]  # bump centres on the face
     c, nk = GV0[k], vertex_normals(GV0, base.faces.astype(np.int64))[k]
@@ -109,7 +109,7 @@ def test_landmark_error_and_misalignment_do_not_bias_the_surface(base):
 
 
 def test_large_hole_does_not_pull_the_surface_in(base):
-    from pipeline.core.geometry import vertex_normals
+    from pipeline.geometry.topology import vertex_normals
 
     for seed in (None, 5):
         GV = base.vertices.astype(float) if seed is None else _identity(base, seed, 0.5)

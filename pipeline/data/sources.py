@@ -277,7 +277,7 @@ def ict_expression_mix(rng: np.random.Generator, kind: str) -> dict:
 
 
 def _make_ict(name: str, index: int, seed: int) -> EvalScan:
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
 
     base = load_base()
     rng = np.random.default_rng([seed, index, _SET_CODE[name]])
@@ -445,7 +445,7 @@ def _bake_texture(UVd: np.ndarray, Vd: np.ndarray, L: np.ndarray, size: int, rng
 
 
 def _make_surrey(name: str, index: int, seed: int, cfg: SurreyScanConfig | None = None) -> EvalScan:
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from .surrey import EXPRESSION_NAMES
 
     cfg = cfg or SurreyScanConfig()
@@ -530,7 +530,7 @@ def _make_surrey(name: str, index: int, seed: int, cfg: SurreyScanConfig | None 
 
 
 def _make_meshmonk(name: str, index: int, seed: int) -> EvalScan:
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from ..core.io import load_mesh
 
     if index != 0:

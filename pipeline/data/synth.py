@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from ..core.base_model import BaseHead, load_base, load_demo_extras
+from ..face.base_model import BaseHead, load_base, load_demo_extras
 
 log = logging.getLogger("scan3dmm.data")
 

@@ -132,7 +132,7 @@ def measurement_definitions(glb: dict, mean_mm: np.ndarray, label: np.ndarray, p
                             path: str | Path = "<glb>", definitions: str | Path | None = None) -> dict:
     """The contract's ``measurements`` object (``pipeline/export/README.md``, Live measuring)
     for a GLB without one: points as glTF vertex indices, the definitions, parts, selection."""
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from ..measure.definitions import DEFINITIONS_FILE, load_measurements
 
     base = load_base()

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.geometry import vertex_normals
+from ..geometry.topology import vertex_normals
 from ..core.io import write_bytes
 
 MM_TO_M = 1e-3

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from ..core.geometry import vertex_normals
+from ..geometry.topology import vertex_normals
 from .gltf import Material, MeshNode, Primitive, split_by_uv
 from .interior import InteriorFit
 from .transfer import CORRECTIVE, DeformationTransfer, deformation_gradients, inverted_triangles, naive_transfer

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.base_model import MODELS_DIR
+from ..face.base_model import MODELS_DIR
 from ..core.io import load_npz
 
 INTERIOR_FILE = MODELS_DIR / "base" / "interior.npz"

@@ -50,7 +50,7 @@ import numpy as np
 
 from scipy.spatial.transform import Rotation
 
-from ..core.geometry import vertex_normals
+from ..geometry.topology import vertex_normals
 from .surface import ScanSurface
 
 log = logging.getLogger("scan3dmm.face")

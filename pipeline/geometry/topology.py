@@ -1,6 +1,6 @@
 """Mesh topology and connectivity (numpy / scipy.sparse in and out): vertex adjacency, the
 length-weighted edge graph, boundary edges and ordered boundary loops, connected components,
-one-ring growth and hop distances, area-weighted vertex normals (trimesh)."""
+one-ring growth and hop distances, vertex normals (area- or angle-weighted)."""
 from __future__ import annotations
 
 import numpy as np
@@ -114,8 +114,27 @@ def hop_distance(adj: sp.spmatrix, source: np.ndarray, max_hops: int) -> np.ndar
     return hops
 
 
-def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (trimesh)."""
-    import trimesh
+def vertex_normals(V: np.ndarray, F: np.ndarray, weighting: str = "area") -> np.ndarray:
+    """Unit vertex normals, the one implementation every stage uses; an unreferenced vertex gets a
+    zero normal (``area``) or trimesh's default (``angle``).
 
-    return np.asarray(trimesh.Trimesh(V, F, process=False).vertex_normals, float)
+    ``weighting="area"`` (default): n_i = sum over incident faces of (b - a) x (c - a), i.e. each
+    face normal weighted by twice its area (hand-written, numpy: three ``np.add.at``; the wrap,
+    face prior, landmarks and export use it). ``weighting="angle"``: each face normal weighted by
+    the corner angle at the vertex (Thuermer & Wuethrich 1998; trimesh's ``vertex_normals``), the
+    weighting the rig correspondence and the mapping's synthetic cases were measured with (up to
+    0.22 apart from ``area`` on a noisy icosphere, so each keeps its own: figures unchanged)."""
+    if weighting == "angle":
+        import trimesh
+
+        return np.asarray(trimesh.Trimesh(V, F, process=False).vertex_normals, float)
+    if weighting != "area":
+        raise ValueError(f"vertex_normals: weighting must be 'area' or 'angle', got {weighting!r}")
+    v = np.asarray(V, float)
+    f = np.asarray(F, np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    vn = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(vn, f[:, k], fn)
+    nrm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return vn / np.where(nrm > 0, nrm, 1.0)

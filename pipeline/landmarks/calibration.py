@@ -37,7 +37,7 @@ def calibration_key(base, poses_base, width, height, yfov, detector: str, msaa) 
     import dlib
     import face_recognition_models
 
-    from ..core.base_model import load_demo_extras
+    from ..face.base_model import load_demo_extras
 
     h = hashlib.sha1()
     ex = load_demo_extras()  # the eyeballs rendered with the base head
@@ -64,7 +64,7 @@ def base_head_offsets(est, R, base, poses_base, sim=None, snap_to=None, colors=N
     curvature shading (``cavity``). None if the detector finds nothing on the base."""
     import trimesh
 
-    from ..core.base_model import load_demo_extras
+    from ..face.base_model import load_demo_extras
 
     # The base head with its eyeballs (ICT's sclera/iris; scanners see eyes, and eyelid
     # points need a surface under them).

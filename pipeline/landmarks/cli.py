@@ -56,7 +56,7 @@ def landmarks_one(scan: str, out: str, record_failure: bool = False, scan_id: st
     from ..core.io import save_mesh, write_bytes, write_json
     from ..core.report import encode_png
     from ..core.status import run_stage
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from .landmarker import ScanLandmarker
     from .qa import contact_sheet, draw_landmarks
 

@@ -51,7 +51,7 @@ def settings_key(est, width: int, height: int, yfov: float, msaa: int) -> str:
     import dlib
     import face_recognition_models
 
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
 
     base = load_base()
     h = hashlib.sha1()

@@ -188,7 +188,7 @@ class EarLandmarker:
                                  labels=[n[:4] for n in base.ear_landmark_names])
             images.append((name, img))
         if self.method == "icp":
-            from ..core.geometry import vertex_normals
+            from ..geometry.topology import vertex_normals
             from .ear_icp import EarICP
 
             icp = self.icp if self.icp is not None else EarICP()

@@ -73,7 +73,7 @@ class LocalSurface:
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
         from scipy.spatial import cKDTree
 
-        from ..core.geometry import vertex_normals
+        from ..geometry.topology import vertex_normals
 
         self.V = np.asarray(vertices, float)
         self.F = np.asarray(faces, np.int64)
@@ -246,7 +246,7 @@ def smoothed_height(vertices: np.ndarray, faces: np.ndarray, scale_mm: float) ->
     Taubin 1995). Sparse matrix products: fast on the render copy of a scan (~10^5 vertices)."""
     import scipy.sparse as sp
 
-    from ..core.geometry import vertex_normals
+    from ..geometry.topology import vertex_normals
 
     V = np.asarray(vertices, float)
     F = np.asarray(faces, np.int64)

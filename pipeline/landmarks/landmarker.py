@@ -74,7 +74,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.base_model import INNER51, JAW, load_base
+from ..face.base_model import INNER51, JAW, load_base
 from ..clean.working import cluster_decimate
 from ..core.progress import progress
 from ..core.render import MeshRenderer

@@ -21,7 +21,7 @@ import logging
 
 import numpy as np
 
-from ..core.base_model import INNER51, JAW
+from ..face.base_model import INNER51, JAW
 from .align import robust_umeyama
 
 log = logging.getLogger("scan3dmm.landmarks")

@@ -14,7 +14,7 @@ def errors_to_truth(doc: dict, truth_file: Path) -> dict:
     """Mean 3D error (mm) per landmark group of a ``landmarks.json`` against a demo scan's
     ``ground_truth.npz`` (both in raw scan coordinates; ``to_mm`` converts). Ear ground truth is
     recomputed from the base-topology vertices with the current ear indices."""
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
 
     gt = np.load(truth_file)
     to_mm = float(gt["to_mm"])
@@ -31,7 +31,7 @@ def errors_to_truth(doc: dict, truth_file: Path) -> dict:
 
 def base_ear_pictures(size: int = 360) -> list[tuple[np.ndarray, str]]:
     """Close-ups of the base mesh's ears with the 6 ear landmarks per side (their definition)."""
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from ..core.render import MeshRenderer, look_at
     from .ears import SIDES
     from .qa import draw_landmarks

@@ -59,7 +59,7 @@ def model_landmarks(points: np.ndarray, base, use: np.ndarray, n_modes: int = 10
 def steady_brows(points: np.ndarray, base, weight: float = 0.5, **kw) -> np.ndarray:
     """``points`` (68, 3) with the brows averaged with the model's prediction from the other
     inner landmarks (weight of the prediction: ``weight``; 0 returns the points)."""
-    from ..core.base_model import INNER51
+    from ..face.base_model import INNER51
 
     if weight <= 0 or not np.isfinite(points[INNER51]).all():
         return points

@@ -16,7 +16,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..geometry.topology import components
+from ..geometry.topology import components, vertex_normals
 from .maps import CrossMap, LandmarkRegion, SurfaceMap, project_to_surface, vertex_map
 
 REGION_SIGMA_MM = {"nose": 14.0, "mouth": 14.0, "ear": 12.0}
@@ -43,7 +43,7 @@ def visible_face_mask() -> np.ndarray:
     ray here is an exact, independent float32 query, so the mask is identical across runs."""
     import open3d as o3d
 
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from ..core.render import framing_distance
 
     base = load_base()
@@ -69,7 +69,7 @@ def visible_face_mask() -> np.ndarray:
 def face_region(identity=None, visible_only: bool = True):
     """The base head's face region (vertex group 0), optionally only its outside-visible part
     (largest connected piece, border evened by ``smooth_border``), as (V mm, F, original vertex indices)."""
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
 
     base = load_base()
     V = base.shape(identity=identity)
@@ -114,7 +114,7 @@ def smooth_border(keep: np.ndarray, adj, max_rounds: int = 10) -> np.ndarray:
 
 def region_landmarks(name: str) -> np.ndarray:
     """Base-head vertex indices of the landmarks of a region (nose, mouth, ear)."""
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
 
     base = load_base()
     if name == "nose":
@@ -166,13 +166,11 @@ def drift_map(VA, FA, VB, FB, truth_ab: SurfaceMap, center: np.ndarray, amplitud
               direction: np.ndarray) -> tuple[CrossMap, np.ndarray]:
     """Corrupt a map near ``center`` with a Gaussian tangential slide of ``amplitude`` mm and
     return both directions (B -> A by projecting B onto A's drifted image)."""
-    import trimesh
-
     Y = truth_ab.points(VB, FB)
     w = np.exp(-np.sum((VA - center) ** 2, axis=1) / (2 * sigma**2))
     d = direction / np.linalg.norm(direction)
     # slide within each point's tangent plane (a normal component would fold the projection)
-    nrm = trimesh.Trimesh(VA, FA, process=False).vertex_normals
+    nrm = vertex_normals(VA, FA, weighting="angle")
     d_t = d[None, :] - np.einsum("ij,j->i", nrm, d)[:, None] * nrm
     Yd = Y + amplitude * w[:, None] * d_t
     ab = project_to_surface(Yd, VB, FB)

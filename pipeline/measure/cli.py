@@ -135,7 +135,7 @@ def _head_vertices(src: Path, base) -> tuple[np.ndarray, str]:
 def _measure(args, st) -> None:
     import pandas as pd
 
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from ..core.io import write_json, write_text
     from ..model.parts import load_parts
 
@@ -195,7 +195,7 @@ def run_bind(args: argparse.Namespace) -> int:
 def _bind(args, st, group) -> None:
     import pandas as pd
 
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from ..core.io import write_text
     from ..core.status import StageError
     from ..model.build import load_heads
@@ -284,7 +284,7 @@ def run_edit(args: argparse.Namespace) -> int:
 
 
 def _edit(args, st) -> None:
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from ..core.io import load_mesh, save_mesh, write_bytes, write_json
     from ..core.report import encode_png
     from ..model.model import load_model

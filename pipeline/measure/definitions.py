@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.base_model import MODELS_DIR
+from ..face.base_model import MODELS_DIR
 from ..core.io import read_json
 
 DEFINITIONS_FILE = MODELS_DIR / "base" / "measurements.json"
@@ -209,7 +209,7 @@ class MeasurementSet:
 def load_measurements(path: str | Path = DEFINITIONS_FILE, base=None, parts=None) -> MeasurementSet:
     """Measurement definitions resolved on the base mesh (``load_base()`` by default) and, when
     ``parts`` is given, assigned to parts."""
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
 
     path = Path(path)
     if not path.exists():

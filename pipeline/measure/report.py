@@ -13,7 +13,7 @@ def edit_picture(res, faces, size: int = 220) -> np.ndarray:
     from the front, three-quarter and side; stacked rows, same framing."""
     from ..model.views import colored_views, heat_colors
 
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
 
     V0, V1 = res.start, res.vertices
     F = V0[load_base().landmarks68]                 # frame the face, where the edits are

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.base_model import MODELS_DIR
+from ..face.base_model import MODELS_DIR
 from ..geometry.geodesic import HeatGeodesics
 from ..geometry.topology import components, grow, hop_distance, vertex_adjacency
 from ..core.io import save_npz
@@ -156,7 +156,7 @@ def make_parts(base=None, radii: dict | None = None, seeds: dict | None = None, 
                min_island: int = 30) -> Parts:
     """Landmark-seeded geodesic parts on the base head (see module docstring)."""
 
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
 
     base = base or load_base()
     radii = {**DEFAULT_RADII, **(radii or {})}

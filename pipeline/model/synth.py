@@ -12,7 +12,7 @@ from ..geometry.rigid import apply, random_rigid
 def sample_heads(n: int, seed: int = 0, n_modes: int = 100, max_angle_deg: float = 8.0, max_shift_mm: float = 8.0,
                  base=None) -> np.ndarray:
     """(n, N, 3) float32 heads."""
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
 
     base = base or load_base()
     rng = np.random.default_rng(seed)
@@ -29,7 +29,7 @@ def write_heads(folder, n: int, seed: int = 0, groups=("female", "male"), val_fr
     ``head.ply``), alternating groups; returns ``[(status_path, group, split)]``."""
     from pathlib import Path
 
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from ..core.io import save_mesh
     from ..core.status import StageStatus
 
@@ -51,7 +51,7 @@ def feature_weights(base=None, sigma_mm: float = 20.0) -> np.ndarray:
     """(5, N) smooth soft assignment of vertices to eyes, nose, mouth, ears, rest: Gaussian of
     the heat-geodesic distance from each feature's landmarks (independent of ``parts``)."""
 
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
 
     base = base or load_base()
     V, F, lm = base.vertices.astype(float), base.faces.astype(np.int64), base.landmarks68
@@ -68,7 +68,7 @@ def sample_part_mixed_heads(n: int, seed: int = 0, n_modes: int = 100, sigma_mm:
     nose, mouth, ears, rest) takes the displacement of its own N(0,1) identity, blended by
     ``feature_weights``; then a random rigid pose. Models the premise of a part-based face model
     (features vary independently), which heads from global modes alone do not have."""
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
 
     base = base or load_base()
     rng = np.random.default_rng(seed)

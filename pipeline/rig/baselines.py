@@ -35,10 +35,10 @@ def robust_weights_transfer(W_src: sp.spmatrix, Vs: np.ndarray, Fs: np.ndarray, 
 
     diag = bbox_diagonal(Vt)
     d, tri, bary, _ = closest_points(Vt, Vs, Fs)
-    Ns = vertex_normals(Vs, Fs)
+    Ns = vertex_normals(Vs, Fs, weighting="angle")
     ns = np.einsum("nk,nkd->nd", bary, Ns[Fs[tri]])
     ns /= np.maximum(np.linalg.norm(ns, axis=1, keepdims=True), 1e-12)
-    nt = vertex_normals(Vt, Ft)
+    nt = vertex_normals(Vt, Ft, weighting="angle")
     matched = (d <= distance * diag) & (np.abs((ns * nt).sum(1)) >= np.cos(np.radians(angle)))
     W_match = barycentric_matrix(tri, bary, Fs, len(Vs)) @ sp.csr_matrix(W_src)
     free = np.flatnonzero(~matched)

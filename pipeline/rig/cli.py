@@ -79,6 +79,7 @@ def load_mhskel_rig(path: Path):
 
 def _run_one(args, source, src_markers, target_path: Path, markers_path: Path, out: Path, st):
     from ..core.io import load_mesh, save_npz, write_json
+    from ..geometry.topology import vertex_normals
     from .evaluate import load_ground_truth, rig_errors
     from .gltf import write_skinned_glb
     from .lbs import random_pose
@@ -102,7 +103,7 @@ def _run_one(args, source, src_markers, target_path: Path, markers_path: Path, o
                      filtering="barycentric" if args.no_filtering else args.weights,
                      max_influences=args.max_influences)
     tr.fit(source, Vt, Ft, (s_tri[si], s_bary[si]), (t_tri[ti], t_bary[ti]),
-           target_normals=np.asarray(mesh.vertex_normals, float), name=target_path.stem)
+           target_normals=vertex_normals(Vt, Ft, weighting="angle"), name=target_path.stem)
     rig, corr, info = tr.rig_, tr.correspondence_, tr.info_
     write_skinned_glb(rig, out / "rig.glb")
     save_npz(out / "correspondence.npz", deformed=corr.deformed, src_tri=corr.src_tri, src_bary=corr.src_bary,

@@ -103,7 +103,7 @@ class SurfaceCorrespondence:
         x0 = (X0 - centre) / diag
         vt = (Vt - centre) / diag
         pm = (pt - centre) / diag
-        Nt = vertex_normals(Vt, Ft) if target_normals is None else np.asarray(target_normals, float)
+        Nt = vertex_normals(Vt, Ft, weighting="angle") if target_normals is None else np.asarray(target_normals, float)
         At = voronoi_areas(vt, Ft)
         import igl
 
@@ -122,7 +122,7 @@ class SurfaceCorrespondence:
             t = k / max(k_iter - 1, 1)
             s_k = self.stiffness[0] * (self.stiffness[1] / self.stiffness[0]) ** t
             m_k = self.marker_weight[0] * (self.marker_weight[1] / self.marker_weight[0]) ** t
-            Ns = vertex_normals(x, Fs)
+            Ns = vertex_normals(x, Fs, weighting="angle")
             d, tri, bary, cp = target_index.query(x)
             nt = np.einsum("nk,nkd->nd", bary, Nt[Ft[tri]])
             ok = (Ns * nt).sum(1) > cos_max * np.linalg.norm(nt, axis=1)

@@ -88,8 +88,8 @@ class DenseSurfaceError:
         from .surface import barycentric_matrix, voronoi_areas
 
         _, tri, bary, P = ClosestPointIndex(truth.vertices, truth.faces).query(fine.vertices)
-        nt = np.einsum("nk,nkd->nd", bary, vertex_normals(truth.vertices, truth.faces)[truth.faces[tri]])
-        ok = (nt * vertex_normals(fine.vertices, fine.faces)).sum(1) > 0.0
+        nt = np.einsum("nk,nkd->nd", bary, vertex_normals(truth.vertices, truth.faces, weighting="angle")[truth.faces[tri]])
+        ok = (nt * vertex_normals(fine.vertices, fine.faces, weighting="angle")).sum(1) > 0.0
         self.kept_fraction = float(ok.mean())
         self.B = barycentric_matrix(tri[ok], bary[ok], truth.faces, len(truth.vertices))
         self.area = voronoi_areas(fine.vertices, fine.faces)[ok]

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.base_model import MODELS_DIR
+from ..face.base_model import MODELS_DIR
 from .rig import Rig, bone_frames, normalize_weights
 
 DM_TO_MM = 100.0

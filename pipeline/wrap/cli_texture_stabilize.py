@@ -45,7 +45,7 @@ def _run_on_wrap(stage: str, args, body) -> int:
 
 
 def cmd_texture(args) -> int:
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from ..core.io import load_mesh, write_bytes, write_text
     from ..core.render import thumbnail
     from ..core.report import encode_png

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from ..core.base_model import load_base
+from ..face.base_model import load_base
 from ..core.io import load_mesh, save_mesh, write_json
 from ..core.status import StageStatus
 from .frames import apply

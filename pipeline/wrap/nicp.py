@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.geometry import vertex_normals
+from ..geometry.topology import vertex_normals
 from ..core.progress import progress
 from ..face.surface import ScanSurface
 from ..geometry.solve import spd_factor

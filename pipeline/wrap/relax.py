@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.geometry import vertex_normals
+from ..geometry.topology import vertex_normals
 from ..geometry.topology import vertex_adjacency
 
 

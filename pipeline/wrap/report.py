@@ -57,7 +57,7 @@ def wrap_report(status_files: list[Path], out: Path, ground_truth: Path | None =
     import pandas as pd
     import trimesh
 
-    from ..core.base_model import load_base
+    from ..face.base_model import load_base
     from ..core.io import load_mesh
     from ..core.render import thumbnail
     from ..core.report import Report

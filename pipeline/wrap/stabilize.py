@@ -168,7 +168,7 @@ class MouthStabilizer:
         """Fit the stabilizer to the template (``base``, default the package's base head): its
         inner-lip contours (``contours_``), the jawOpen field (``J_``), the mandible region that
         is free (``free_``) and its soft handle (``handle_``). Returns self."""
-        from ..core.base_model import load_base
+        from ..face.base_model import load_base
 
         self.base_ = load_base() if base is None else base
         self.contours_ = mouth_contours(self.base_)

@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.base_model import load_base
-from ..core.geometry import vertex_normals
+from ..face.base_model import load_base
+from ..geometry.topology import vertex_normals
 from ..face.prior import fit_shape_prior
 from ..face.surface import ScanSurface
 from .frames import ScanLandmarks
