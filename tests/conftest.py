@@ -1,12 +1,60 @@
 """Shared fixtures: the base head and its parts (loaded once), and small real demo scans made
-once per session by the real generator."""
+once per session by the real generator.
+
+The suite runs on two pytest-xdist workers (README: ``pytest -q -n 2``; ``--dist loadgroup`` in
+pyproject). Each test module is one work unit (its module fixtures are built once), except the
+modules that read the shared demo build: those that only read it (browser, export) form the first
+unit, so one worker starts the build at once while the other runs the independent modules; the
+workflow and SLURM tests, which also build, form the last unit. The session fixtures that make
+data (``demo_dir``, ``demo_build``) are made once for all workers, under a file lock."""
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import json
 import os
+from pathlib import Path
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import pytest  # noqa: E402
+
+FIRST_UNIT = {"test_browser.py", "test_export.py"}     # read the demo build only
+LAST_UNIT = {"test_workflow.py", "test_slurm.py"}      # read it and run builds of their own
+
+
+def pytest_collection_modifyitems(config, items):
+    """One xdist work unit per module (``xdist_group``), the demo-build readers first and the
+    builders last (run with ``--no-loadscope-reorder``, which keeps this order)."""
+    def unit(item):
+        name = item.path.name
+        return "demo_build_readers" if name in FIRST_UNIT else "demo_build_builders" if name in LAST_UNIT else name
+
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(unit(item)))
+    rank = {"demo_build_readers": 0, "demo_build_builders": 2}
+    items.sort(key=lambda it: rank.get(unit(it), 1))   # stable: file order kept within each rank
+
+
+def _shared_root(tmp_path_factory) -> Path:
+    """The folder every xdist worker of this run shares (each worker's basetemp is a child of it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@contextlib.contextmanager
+def _once(tmp_path_factory, name: str):
+    """Yield (folder, done-marker) under an exclusive lock, so the first worker to arrive makes the
+    data and the others wait for it and reuse it; the marker records the outcome (a failed build
+    fails every worker with the same message, without a second attempt)."""
+    root = _shared_root(tmp_path_factory)
+    folder = root / name
+    with open(root / f"{name}.lock", "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield folder, folder / ".made.json"
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 @pytest.fixture(scope="session")
@@ -31,11 +79,14 @@ def demo_dir(tmp_path_factory):
     from pipeline.data.cli import write_manifest, write_scan
     from pipeline.data.synth import SynthConfig
 
-    out = tmp_path_factory.mktemp("demo")
-    cfg = SynthConfig()  # the demo defaults
-    for i in range(3):
-        write_scan(i, out, seed=7, n_scans=3, cfg=cfg)
-    write_manifest(out, 3)
+    with _once(tmp_path_factory, "demo") as (out, made):
+        if not made.exists():
+            out.mkdir(parents=True, exist_ok=True)
+            cfg = SynthConfig()  # the demo defaults
+            for i in range(3):
+                write_scan(i, out, seed=7, n_scans=3, cfg=cfg)
+            write_manifest(out, 3)
+            made.write_text(json.dumps({"ok": True}))
     return out
 
 
@@ -47,15 +98,18 @@ def demo_build(tmp_path_factory):
     validation). Returns the build's ``out`` folder; tests must not modify it."""
     import subprocess
     import sys
-    from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    base = tmp_path_factory.mktemp("demo_build")
-    out = base / "results"
-    cfg = base / "config.yaml"
-    cfg.write_text(f"out: {out}\ninput:\n  demo:\n    n_scans: 6\n    seed: 0\n")
-    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(root / "Snakefile"), "--directory", str(root),
-           "--cores", "2", "--keep-going", "--configfile", str(cfg)]
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=1500)
-    assert r.returncode == 0, r.stderr[-3000:]
+    with _once(tmp_path_factory, "demo_build") as (base, made):
+        out = base / "results"
+        if not made.exists():
+            base.mkdir(parents=True, exist_ok=True)
+            cfg = base / "config.yaml"
+            cfg.write_text(f"out: {out}\ninput:\n  demo:\n    n_scans: 6\n    seed: 0\n")
+            cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(root / "Snakefile"), "--directory", str(root),
+                   "--cores", "2", "--keep-going", "--configfile", str(cfg)]
+            r = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=1500)
+            made.write_text(json.dumps({"returncode": r.returncode, "stderr": r.stderr[-3000:]}))
+        rec = json.loads(made.read_text())
+    assert rec["returncode"] == 0, rec["stderr"]
     return out
