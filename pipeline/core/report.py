@@ -54,17 +54,15 @@ def _data_uri(image: bytes | str | Path | Any, mime: str = "image/png") -> str:
 def encode_png(img, fast: bool = False) -> bytes:
     """Encode an RGB(A) uint8 numpy image as PNG bytes.
 
-    ``fast``: zlib level 3 without PIL's ``optimize`` pass, for per-scan outputs (texture maps,
-    QA pictures: a 1024 px map ~0.1 s instead of 2-7 s on a busy machine, ~20 % larger file);
-    the default keeps embedded report pictures small.
+    ``fast``: zlib level 3, for per-scan outputs (texture maps, QA pictures: ~20 % larger than
+    level 6). The default is zlib's own level 6 without PIL's ``optimize`` pass: on the landmark
+    report's 300 px ear pictures 27 ms instead of 268 ms for 76 KB instead of 72 KB (a 40-scan
+    landmark report encodes 160 pictures), so reports stay small without the exhaustive search.
     """
     from PIL import Image
 
     buf = io.BytesIO()
-    if fast:
-        Image.fromarray(img).save(buf, format="PNG", compress_level=3)
-    else:
-        Image.fromarray(img).save(buf, format="PNG", optimize=True)
+    Image.fromarray(img).save(buf, format="PNG", compress_level=3 if fast else 6)
     return buf.getvalue()
 
 
