@@ -131,11 +131,12 @@ def group_records(out: str | Path, groups=None) -> pd.DataFrame:
     """One row per group-level record (model build, engine export, measurement binding);
     ``groups``: only the build's own groups (the map-edit examples are kept)."""
     out = Path(out)
+    wanted = None if groups is None else set(groups)
     rows = []
     for stage, pattern in GROUP_STAGES:
         for path in sorted(out.glob(pattern)):
             group_dir = path.parent.parent if path.parent.name == "export" else path.parent
-            if groups is not None and stage != "map-edit" and group_dir.name not in set(groups):
+            if wanted is not None and stage != "map-edit" and group_dir.name not in wanted:
                 continue
             try:
                 rec = read_json(path)
