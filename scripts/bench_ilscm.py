@@ -674,6 +674,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one seed, small disk only")
     ap.add_argument("--unseen-only", action="store_true", help="only the unseen-case sweep (printed, not written)")
+    ap.add_argument("--out", default=str(ROOT / "reports" / "bench"), help="folder for ilscm.json / ilscm.md")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("scan3dmm.mapping").setLevel(logging.WARNING)
@@ -753,7 +754,8 @@ def main():
         if "speedup_vs_igl_fallback" in r)
     full = [r["seconds"] + r["seconds_prepare"] for r in face]
     summary["whole edit incl. segmentation + ABF++ + ILSCM (face cases), median s"] = f"{np.median(full):.2f}"
-    out = ROOT / "reports" / "bench"
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     verdict = lambda ok: "met" if ok else "NOT met"  # noqa: E731
     n_new = sum(r["new_flips"] for r in il)
     res_ok = sum(r["conformal_residual"] <= sm[r["case"]]["conformal_residual"] for r in reached)

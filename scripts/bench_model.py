@@ -134,7 +134,9 @@ def main() -> None:
     ap.add_argument("--scale", type=int, nargs="*", default=[40, 200, 1000])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="60 heads, sizes 16 40, scale 40 (smoke run)")
+    ap.add_argument("--out", default=str(OUT), help="folder for model.json / model.md (default reports/bench)")
     args = ap.parse_args()
+    out = Path(args.out)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("scan3dmm.model").setLevel(logging.INFO)
     if args.quick:
@@ -177,10 +179,10 @@ def main() -> None:
     result["scale"] = scale
     result["load_average_1min"] = {"min": round(min(load), 2), "max": round(max(load), 2)}
     result["targets"] = targets(result)
-    OUT.mkdir(parents=True, exist_ok=True)
-    write_json(OUT / "model.json", result)
-    write_text(OUT / "model.md", markdown(result))
-    print((OUT / "model.md").read_text())
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "model.json", result)
+    write_text(out / "model.md", markdown(result))
+    print((out / "model.md").read_text())
 
 
 def _row(run, method):

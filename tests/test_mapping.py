@@ -212,10 +212,10 @@ def test_editor_lambda_to_zero_returns_input_map(mouth_case):
     c = mouth_case
     ed = MapEditor(ILSCM(lambda0=1e-12, min_lambda=0.0, max_iter=2)).fit(c.VA, c.FA, c.VB, c.FB, c.initial, c.regions)
     info = ed.regions_[0]
-    assert info["solver"].n_iter_ == 2 and info["solver"].lambda0 == 1e-12   # a fitted copy of the given ILSCM
+    assert info.solver.n_iter_ == 2 and info.solver.lambda0 == 1e-12   # a fitted copy of the given ILSCM
     assert ed.ilscm.uv_ is None and ed.ilscm.n_iter_ == 0                    # the template stays unfitted
-    p = info["problem"]
-    assert np.abs(info["solver"].uv_ - p.U0).max() < 1e-8 * np.ptp(p.U0)
+    p = info.problem
+    assert np.abs(info.solver.uv_ - p.U0).max() < 1e-8 * np.ptp(p.U0)
     # the deformed side's map comes back unchanged; the other direction is re-read from the
     # overlay, so it can only move by the input maps' own A->B / B->A disagreement
     if p.source == "A":
@@ -227,7 +227,7 @@ def test_editor_lambda_to_zero_returns_input_map(mouth_case):
 def test_agreeing_landmarks_leave_map_unchanged(mouth_case):
     c = mouth_case
     ed = MapEditor().fit(c.VA, c.FA, c.VB, c.FB, c.truth, c.regions)   # the true map: landmarks agree
-    assert ed.regions_[0]["skipped"]
+    assert ed.regions_[0].skipped
     assert np.array_equal(ed.map_.ab.tri, c.truth.ab.tri) and np.array_equal(ed.map_.ab.bary, c.truth.ab.bary)
     assert np.array_equal(ed.map_.ba.tri, c.truth.ba.tri) and np.array_equal(ed.map_.ba.bary, c.truth.ba.bary)
 
@@ -236,7 +236,7 @@ def test_edit_fixes_region_and_keeps_outside(mouth_case):
     c = mouth_case
     ed = MapEditor().fit(c.VA, c.FA, c.VB, c.FB, c.initial, c.regions)
     info = ed.regions_[0]
-    p = info["problem"]
+    p = info.problem
     seg_a = p.patch_a.vid
     seg_b = p.patch_b.vid
     out_a = np.setdiff1d(np.arange(len(c.VA)), seg_a)
@@ -248,8 +248,8 @@ def test_edit_fixes_region_and_keeps_outside(mouth_case):
     e0 = point_distance(c.VB, c.FB, c.initial.ab, c.truth.ab)[seg_a]
     e1 = point_distance(c.VB, c.FB, ed.map_.ab, c.truth.ab)[seg_a]
     assert e1.mean() < 0.8 * e0.mean()
-    assert info["landmark_error_after"].max() < info["landmark_error_before"].max() / 50
-    assert info["flips_final"] <= info["flips_initial"]
+    assert info.landmark_error_after.max() < info.landmark_error_before.max() / 50
+    assert info.flips_final <= info.flips_initial
     # both segments (the mouth slit inside) flattened by ABF++, not the fallback
     assert p.src.method == "abf++" and p.tgt.method == "abf++"
 
@@ -262,12 +262,12 @@ def test_landmark_near_mesh_border_converges_once_that_border_is_free():
     converges without new flips, the error inside drops and the map outside stays put."""
     c = make_case("ear", seed=1, remesh_b="isotropic")
     old = MapEditor(ILSCM(max_iter=60), free_hole_borders="touching").fit(c.VA, c.FA, c.VB, c.FB, c.initial, c.regions).regions_[0]
-    assert not old["solver"].converged_ and old["landmark_error_after"].max() > 0.3
+    assert not old.solver.converged_ and old.landmark_error_after.max() > 0.3
     ed = MapEditor().fit(c.VA, c.FA, c.VB, c.FB, c.initial, c.regions)
     info = ed.regions_[0]
-    p, s = info["problem"], info["solver"]
+    p, s = info.problem, info.solver
     assert s.converged_ and s.n_iter_ <= 5 and s.lambda_ == 1000.0
-    assert info["landmark_error_after"].max() < info["landmark_error_before"].max() / 50
+    assert info.landmark_error_after.max() < info.landmark_error_before.max() / 50
     A0 = signed_areas(p.U0, p.src.F)
     new_flips = (signed_areas(s.uv_, p.src.F) <= 0) & (A0 > 1e-10 * np.abs(A0).mean())
     assert not new_flips.any()
@@ -299,10 +299,10 @@ def test_target_segment_grows_to_hold_images_across_the_mouth_slit():
         edit_mod.prepare_region(c.VA, c.FA, c.VB, c.FB, c.initial, c.regions[0], max_img_rings=0)
     ed = MapEditor().fit(c.VA, c.FA, c.VB, c.FB, c.initial, c.regions)
     info = ed.regions_[0]
-    p = info["problem"]
+    p = info.problem
     m_st, F_t = (c.initial.ab, c.FB) if p.source == "A" else (c.initial.ba, c.FA)
     assert (p.tgt.local_faces(len(F_t))[m_st.tri[p.src.vid]] >= 0).all()
-    assert info["solver"].converged_
+    assert info.solver.converged_
     seg_a = p.patch_a.vid
     e0 = point_distance(c.VB, c.FB, c.initial.ab, c.truth.ab)[seg_a]
     e1 = point_distance(c.VB, c.FB, ed.map_.ab, c.truth.ab)[seg_a]
@@ -366,7 +366,7 @@ def test_documented_example_matches_generator_and_schema(mouth_case):
     schema = json.loads((root / "config/schema/mapping.schema.json").read_text())
     cfg = yaml.safe_load((root / "config/examples/map_edit/config.yaml").read_text())
     jsonschema.validate(cfg, schema)
-    with pytest.raises(jsonschema.ValidationError):
+    with pytest.raises(jsonschema.ValidationError, match="'elbow' is not one of"):
         jsonschema.validate({"mapping": {"examples": [{"name": "x", "region": "elbow"}]}}, schema)
 
 
@@ -467,7 +467,7 @@ def test_input_fold_opens_and_the_unseen_mouth_case_converges():
     c = make_case("mouth", seed=2, remesh_b="isotropic")
     ed = MapEditor().fit(c.VA, c.FA, c.VB, c.FB, c.initial, c.regions)
     info = ed.regions_[0]
-    p, s = info["problem"], info["solver"]
+    p, s = info.problem, info.solver
     A0 = signed_areas(p.U0, p.src.F)
     assert (A0 < 0).sum() > 10   # the case does hold an input fold
     old = ILSCM(inverted_ed="layout", max_iter=60).fit(p.U0, p.src.F, p.landmarks, p.boundary, p.boundary_star)

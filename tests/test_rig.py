@@ -267,7 +267,7 @@ def test_cli_demo_target_and_transfer(tmp_path, capsys):
     capsys.readouterr()
     assert main(["rig-transfer", "makehuman", str(bad), "--out", str(tmp_path / "b")]) == 1
     err = capsys.readouterr().err.strip().splitlines()[-1]
-    assert err.startswith("scan3dmm rig-transfer: error:") and str(bad) in err
+    assert err.startswith("scan3dmm rig-transfer: error:") and str(bad) in err and "empty file" in err
 
 
 UPSTREAM = Path(__file__).resolve().parents[2] / "shared" / "data" / "makehuman" / "default.mhskel"

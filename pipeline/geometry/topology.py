@@ -26,13 +26,18 @@ def edge_graph(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
     return G.maximum(G.T).tocsr()
 
 
-def boundary_vertices(F: np.ndarray, n: int) -> np.ndarray:
-    """Mask of vertices on a boundary edge (an edge used by one triangle)."""
+def boundary_edges(F: np.ndarray) -> np.ndarray:
+    """(B, 2) boundary edges (used by one triangle), each as (smaller, larger) vertex id, sorted."""
     F = np.asarray(F)
     e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
     uniq, cnt = np.unique(e, axis=0, return_counts=True)
+    return uniq[cnt == 1]
+
+
+def boundary_vertices(F: np.ndarray, n: int) -> np.ndarray:
+    """Mask of vertices on a boundary edge (an edge used by one triangle)."""
     mask = np.zeros(n, bool)
-    mask[uniq[cnt == 1].ravel()] = True
+    mask[boundary_edges(F).ravel()] = True
     return mask
 
 

@@ -103,19 +103,19 @@ def edit_and_write(VA, FA, VB, FB, cmap, regions, out: Path, truth=None, report:
     rows, rep_regions = [], []
     seg_a_all = np.zeros(len(VA), bool)
     for info in ed.regions_:
-        row = {"region": info["name"], "landmarks": info["n_landmarks"], "skipped": info["skipped"],
-               "landmark_err_before_mm": float(info["landmark_error_before"].max()), "seconds": info["seconds"]}
-        r = {"name": info["name"], "landmarks_a": regions[[x.name for x in regions].index(info["name"])].on_a.points(VA, FA)}
-        if not info["skipped"]:
-            p, s = info["problem"], info["solver"]
+        row = {"region": info.name, "landmarks": info.n_landmarks, "skipped": info.skipped,
+               "landmark_err_before_mm": float(info.landmark_error_before.max()), "seconds": info.seconds}
+        r = {"name": info.name, "landmarks_a": regions[[x.name for x in regions].index(info.name)].on_a.points(VA, FA)}
+        if not info.skipped:
+            p, s = info.problem, info.solver
             va, vb = p.patch_a.vid, p.patch_b.vid
             seg_a_all[va] = True
             row.update(source=p.source, faces_source=len(p.src.F), faces_target=len(p.tgt.F),
                        flatten_source=p.src.method, flatten_target=p.tgt.method, iterations=s.n_iter_,
                        final_lambda=s.lambda_, converged=s.converged_, ilscm_seconds=s.seconds_,
                        linear_solves=s.n_solves_, factorizations=s.n_factorizations_,
-                       flips_initial=info["flips_initial"], flips_final=info["flips_final"],
-                       landmark_err_after_mm=float(info["landmark_error_after"].max()),
+                       flips_initial=info.flips_initial, flips_final=info.flips_final,
+                       landmark_err_after_mm=float(info.landmark_error_after.max()),
                        boundary_star_gap=p.boundary_star_gap)
             r.update(segment_a=va, segment_b=vb, history=s.history_)
         rows.append(row)

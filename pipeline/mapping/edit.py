@@ -4,7 +4,7 @@ with ILSCM (3.1.3) and extract the new maps (3.1.4); regions are edited one afte
 
     editor = MapEditor().fit(VA, FA, VB, FB, initial_map, regions)
     editor.map_          # the edited CrossMap; only vertices inside segments changed
-    editor.regions_      # per region: segments, flattenings, ILSCM history, timings
+    editor.regions_      # per region a RegionEdit: segments, flattenings, the fitted ILSCM, timings
 """
 from __future__ import annotations
 
@@ -250,6 +250,27 @@ def apply_solution(cmap: CrossMap, prob: RegionProblem, uv_src: np.ndarray) -> t
 
 
 @dataclass
+class RegionEdit:
+    """What editing one landmark region did (a result, not an estimator): the landmark distances
+    (mm, on B) before and after, the prepared problem (segments, flattenings) and the fitted
+    ``ILSCM`` (its ``converged_``, ``n_iter_``, ``history_``), the vertices whose map changed
+    (A -> B, B -> A), flipped triangles of the flattening before and after, wall seconds.
+    ``skipped``: the landmarks already agreed (< 1e-6 mm); then only the first fields are set."""
+
+    name: str
+    n_landmarks: int
+    landmark_error_before: np.ndarray
+    skipped: bool = False
+    seconds: float = 0.0
+    problem: RegionProblem | None = None
+    solver: ILSCM | None = None
+    changed: tuple = (0, 0)
+    landmark_error_after: np.ndarray | None = None
+    flips_initial: int = 0
+    flips_final: int = 0
+
+
+@dataclass
 class MapEditor:
     """Local map editing with ILSCM (scikit-learn convention: parameters here, ``fit`` returns
     self, ``map_`` and ``regions_`` fitted).
@@ -267,7 +288,7 @@ class MapEditor:
     grow_bands: int = 1
     free_matched_borders: bool = False
     map_: CrossMap | None = field(default=None, init=False)
-    regions_: list = field(default_factory=list, init=False)
+    regions_: list[RegionEdit] = field(default_factory=list, init=False)
 
     def fit(self, VA, FA, VB, FB, cmap: CrossMap, regions: list[LandmarkRegion]) -> "MapEditor":
         VA, VB = np.asarray(VA, float), np.asarray(VB, float)
@@ -279,11 +300,10 @@ class MapEditor:
             t0 = time.perf_counter()
             before = np.linalg.norm(map_point(region.on_a, FA, current.ab, VB, FB).points(VB, FB)
                                     - region.on_b.points(VB, FB), axis=1)
-            info = {"name": region.name, "n_landmarks": len(region), "landmark_error_before": before}
             if before.max() < 1e-6:
                 log.info("region %s: landmarks already agree; map unchanged", region.name)
-                info.update(skipped=True, seconds=time.perf_counter() - t0)
-                self.regions_.append(info)
+                self.regions_.append(RegionEdit(region.name, len(region), before, skipped=True,
+                                                seconds=time.perf_counter() - t0))
                 continue
             prob = prepare_region(VA, FA, VB, FB, current, region, self.abf_iter, self.free_hole_borders,
                                   self.grow_bands, free_matched_borders=self.free_matched_borders)
@@ -295,13 +315,14 @@ class MapEditor:
                 changed = (0, 0)
             after = np.linalg.norm(map_point(region.on_a, FA, current.ab, VB, FB).points(VB, FB)
                                    - region.on_b.points(VB, FB), axis=1)
-            info.update(skipped=False, problem=prob, solver=solver, changed=changed, landmark_error_after=after,
-                        flips_initial=int(len(flipped(prob.U0, prob.src.F, 1.0))),
-                        flips_final=int(len(flipped(solver.uv_, prob.src.F, 1.0))),
-                        seconds=time.perf_counter() - t0)
+            info = RegionEdit(region.name, len(region), before, skipped=False, problem=prob, solver=solver,
+                              changed=changed, landmark_error_after=after,
+                              flips_initial=int(len(flipped(prob.U0, prob.src.F, 1.0))),
+                              flips_final=int(len(flipped(solver.uv_, prob.src.F, 1.0))),
+                              seconds=time.perf_counter() - t0)
             log.info("region %s: source %s, %d+%d faces, %s/%s, %d iterations, lambda %.4g, %.2f s, landmark error "
                      "%.3f -> %.3f mm", region.name, prob.source, len(prob.src.F), len(prob.tgt.F), prob.src.method,
-                     prob.tgt.method, solver.n_iter_, solver.lambda_, info["seconds"], before.max(), after.max())
+                     prob.tgt.method, solver.n_iter_, solver.lambda_, info.seconds, before.max(), after.max())
             self.regions_.append(info)
         self.map_ = current
         return self

@@ -22,7 +22,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from ..geometry.topology import components, edge_graph
+from ..geometry.topology import boundary_edges, components, edge_graph
 from .maps import SurfaceMap
 
 log = logging.getLogger("scan3dmm.mapping")
@@ -79,10 +79,7 @@ def remove_bowties(F: np.ndarray, FV: sp.csr_matrix, mask: np.ndarray, max_round
     res = mask.copy()
     n = FV.shape[1]
     for _ in range(max_rounds):
-        Fs = F[res]
-        e = np.sort(np.concatenate([Fs[:, [0, 1]], Fs[:, [1, 2]], Fs[:, [2, 0]]]), axis=1)
-        uniq, cnt = np.unique(e, axis=0, return_counts=True)
-        deg = np.bincount(uniq[cnt == 1].ravel(), minlength=n)
+        deg = np.bincount(boundary_edges(F[res]).ravel(), minlength=n)   # boundary edges at each vertex
         bad = deg > 2
         if not bad.any():
             break

@@ -8,18 +8,18 @@
   the source lies within ``distance`` (fraction of the bounding-box diagonal) and whose normals
   agree within ``angle`` degrees copy the barycentric weights there; the others are inpainted by
   minimising trace(W^T Q W) with Q = -L + L M^-1 L (L cotangent, M Voronoi mass matrix) with the
-  matched rows fixed (one sparse solve for all joints). Written here from the paper: no library
+  matched rows fixed (one sparse SPD solve for all joints, ``geometry.solve.spd_solve``). Written here from the paper: no library
   implements it.
 """
 from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from .rig import normalize_weights
 from ..geometry.closest import closest_points
+from ..geometry.solve import spd_solve
 from ..geometry.topology import vertex_normals
 from .surface import barycentric_matrix, bbox_diagonal, voronoi_areas
 
@@ -52,7 +52,7 @@ def robust_weights_transfer(W_src: sp.spmatrix, Vs: np.ndarray, Fs: np.ndarray, 
         Q = (-L + L @ Minv @ L + 1e-9 * sp.diags(voronoi_areas(x, Ft))).tocsr()
         Qff = Q[free][:, free].tocsc()
         rhs = -(Q[free][:, fixed] @ Wd[fixed])
-        Wd[free] = spla.splu(Qff).solve(rhs)
+        Wd[free] = spd_solve(Qff, rhs)        # -L + L M^-1 L + eps M: SPD (cotan stiffness is PSD)
     Wd = np.clip(Wd, 0.0, 1.0)
     Wd[Wd < 1e-6] = 0.0
     return normalize_weights(sp.csr_matrix(Wd)), {"matched_fraction": float(matched.mean())}
