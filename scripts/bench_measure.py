@@ -75,6 +75,48 @@ def dev_variants(base, parts, ms, n, n_val) -> dict:
     return out
 
 
+def slope_mismatch(ed, ms, starts: np.ndarray, names: list[str]) -> dict:
+    """How far the learned binding's slopes (m ~= c + B w, section 4.3) are from the exact
+    Jacobian of the method's head (dm/dw = dm/dP . dP/dw at each start head), over the start heads
+    and the measurements ``names``, on each measurement's own columns: median relative difference
+    ||B_j - J_j|| / ||J_j||, median |B_j| / |J_j| (shrinkage) and median cosine."""
+    sp = ed.space
+    W = np.clip(sp.coefficients(starts), -3, 3)
+    rel, ratio, cos = [], [], []
+    for w in W:
+        Jm = ed.jacobian_at(ms.points(sp.generate(w)))
+        for n in names:
+            j = ms.index(n)
+            c = ed.plan({j: 1.0})["cols"]
+            Jj, Bj = Jm[j, c], ed.binding.coef_[j, c]
+            nj = max(float(np.linalg.norm(Jj)), 1e-12)
+            rel.append(np.linalg.norm(Bj - Jj) / nj)
+            ratio.append(np.linalg.norm(Bj) / nj)
+            cos.append(float(Bj @ Jj) / max(float(np.linalg.norm(Bj)) * nj, 1e-12))
+    return {"relative_difference": float(np.median(rel)), "norm_ratio": float(np.median(ratio)),
+            "cosine": float(np.median(cos))}
+
+
+def dev_diagnosis(base, parts, ms, n, n_val, n_edits: int) -> dict:
+    """The achieved error, step by step, on the DEV_SEED "global modes" group: every method with
+    the same Gauss-Newton solver (analytic Jacobian from the start), and ours with the paper's
+    binding step first (the previous solver); the binding slopes against the exact Jacobian."""
+    t = time.process_time()
+    heads, is_val, model = group_data(sample_heads, n, n_val, DEV_SEED, base, parts)
+    space = PartSubspace(model)
+    s = VARIANTS["tol 0.2 %"]
+    res = bind_measurements(space, ms, base, heads[~is_val], heads[is_val], s["min_r2"], s["tol"], s["pool"])
+    bl = baseline_spaces(heads[~is_val], base.vertices, base.faces, space.n_coefficients)
+    eds = editors_for(space, res, ms, base, heads[~is_val], bl, corr=False)
+    hold = res.selection["selected"]
+    eds["ours local, binding step first"] = FaceEditor(space, ms, res.binding, hold=hold, start="binding", max_steps=8)
+    rows = random_edits(eds, ms, heads[is_val], hold, parts, base.face_mask, n_edits=n_edits, seed=DEV_SEED)
+    summary = {k: summarise(v) for k, v in rows.items()}
+    slopes = {k: slope_mismatch(e, ms, heads[is_val], hold) for k, e in eds.items() if not k.endswith("first")}
+    log.info("dev diagnosis: %s", {k: (v["median_error_step1"], slopes.get(k)) for k, v in summary.items()})
+    return {"edits": n_edits, "summary": summary, "slopes": slopes, "cpu_seconds": time.process_time() - t}
+
+
 def run_group(gname, sampler, seed, base, parts, ms, n, n_val, n_edits, settings: dict) -> tuple[dict, dict]:
     t = time.perf_counter()
     heads, is_val, model = group_data(sampler, n, n_val, seed, base, parts)
@@ -85,6 +127,7 @@ def run_group(gname, sampler, seed, base, parts, ms, n, n_val, n_edits, settings
     bl = baseline_spaces(heads[~is_val], base.vertices, base.faces, space.n_coefficients)
     eds = editors_for(space, res, ms, base, heads[~is_val], bl)
     hold = res.selection["selected"]
+    slopes = {k: slope_mismatch(e, ms, heads[is_val], hold) for k, e in eds.items() if "correlation" not in k}
     log.info("%s: %d selected, binding + baselines in %.0f s; %d random edits x %d methods", gname, len(hold),
              time.perf_counter() - t, n_edits, len(eds))
     rows = random_edits(eds, ms, heads[is_val], hold, parts, base.face_mask, n_edits=n_edits, seed=seed)
@@ -113,7 +156,7 @@ def run_group(gname, sampler, seed, base, parts, ms, n, n_val, n_edits, settings
     out = {"n_train": int((~is_val).sum()), "n_val": int(n_val), "seed": seed, "coefficients": space.n_coefficients,
            "eigenvectors_per_part": dict(zip(parts.names, model.n_eigenvectors)), "selected": hold,
            "per_part_selected": res.binding.part_selected_, "selection_value": res.value, "summary": summary,
-           "ratios": ratios, "timing": timing, "bind_seconds": bind_s, "settings": settings}
+           "ratios": ratios, "timing": timing, "slopes": slopes, "bind_seconds": bind_s, "settings": settings}
     return out, rows
 
 
@@ -128,18 +171,46 @@ def markdown(res: dict) -> str:
     if res.get("note"):
         L += [f"**Note.** {res['note']}", ""]
     dd = res.get("dev_diagnosis")
-    if dd:
-        L += [f"## Off-part movement and error, diagnosed on DEV_SEED {DEV_SEED} (\"global modes\" group, "
-              f"{dd['edits']} random edits on its 12 held-out heads)", "", dd["text"], "",
-              "| method | median error | binding-step error mm (std) | drift held (std) | outside/inside all | "
-              "small-part edits | mask edits: all / shape | median s/edit |", "|---|---|---|---|---|---|---|---|"]
-        for k, s in dd["summary"].items():
-            L.append(f"| {k} | {s['median_error']:.5f} | {s['median_binding_error']:.3f} ({s['median_binding_error_std']:.3f}) | "
-                     f"{s['median_drift_held_std']:.3f} | {100 * s['median_outside_over_inside']:.1f} % | "
-                     f"{100 * s['median_outside_over_inside_small_parts']:.2f} % ({s['edits_small_parts']}) | "
-                     f"{100 * s['median_outside_over_inside_mask']:.0f} % / {100 * s['median_outside_shape_over_inside_mask']:.1f} % | "
-                     f"{s['median_seconds']:.3f} |")
-        L.append("")
+    if dd and "slopes" in dd:
+        sm, sl = dd["summary"], dd["slopes"]
+        o, g, ob = sm["ours local"], sm["global PCA"], sm.get("ours local, binding step first", {})
+        L += [f"## The achieved error step by step, DEV_SEED {DEV_SEED} (\"global modes\" group, {dd['edits']} random edits "
+              f"on its 12 held-out heads; {dd['cpu_seconds']:.0f} s CPU)", "",
+              "Every method with the same solver: Gauss-Newton on its own head from the start, with the analytic "
+              "Jacobian dm/dw = dm/dP . dP/dw (at most 3 steps, stop at 1e-3 mm); 'ours local, binding step first' is "
+              "the previous solver (the paper's learned linear binding as the first step, then up to 8 Gauss-Newton "
+              "steps). Error = |achieved - prescribed| of the edited measurement (mm or deg), medians; binding step = "
+              "the error the learned binding alone leaves from the same start (not part of the edit); slopes = the "
+              "binding's slopes B_j against the exact Jacobian J_j of the method's head, median ||B_j - J_j|| / ||J_j|| "
+              "(and |B_j| / |J_j|, cosine) over the held-out heads and selected measurements.", "",
+              "| method | after 1 step | after 2 | after 3 (= achieved) | p95 achieved | mean steps | binding step | "
+              "slopes vs Jacobian: rel. diff / norm ratio / cos | drift held (std) | outside/inside small-part edits | "
+              "mask edits beyond shift | median s/edit |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for k, x in sm.items():
+            q = sl.get(k)
+            qs = f"{q['relative_difference']:.2f} / {q['norm_ratio']:.2f} / {q['cosine']:.2f}" if q else "(as ours local)"
+            L.append(f"| {k} | {x['median_error_step1']:.5f} | {x['median_error_step2']:.5f} | {x['median_error_step3']:.5f} | "
+                     f"{x['p95_error']:.4f} | {x['mean_steps']:.2f} | {x['median_binding_error']:.3f} | {qs} | "
+                     f"{x['median_drift_held_std']:.3f} | {100 * x['median_outside_over_inside_small_parts']:.2f} % | "
+                     f"{100 * x['median_outside_shape_over_inside_mask']:.1f} % | {x['median_seconds']:.3f} |")
+        best1 = min((k for k in sm if not k.endswith("first")), key=lambda k: sm[k]["median_error_step1"])
+        L += ["", f"**What this says.** The learned binding is where ours lost before (binding step {o['median_binding_error']:.2f} "
+                  f"vs global PCA {g['median_binding_error']:.2f}): its slopes are {sl['ours local']['relative_difference']:.0%} "
+                  f"away from the exact Jacobian of our blended head (norm ratio {sl['ours local']['norm_ratio']:.2f}, cosine "
+                  f"{sl['ours local']['cosine']:.2f}), global PCA's {sl['global PCA']['relative_difference']:.0%} (with all its "
+                  f"components it reproduces the training heads, so regressing near-linear measurements on them recovers the "
+                  f"gradient; our part coefficients describe per-part-aligned shapes and do not carry where the blend puts the "
+                  f"part, and the ridge shrinks what it cannot explain). With the exact Jacobian from the start that "
+                  f"handicap is gone: after one step ours local leaves {o['median_error_step1']:.4f}, global PCA "
+                  f"{g['median_error_step1']:.4f} (lowest after one step: {best1}); after 3 steps every method is at the "
+                  f"solver's stop ({o['median_error_step3']:.1e} vs {g['median_error_step3']:.1e}), so the achieved error "
+                  f"cannot rank the models; what differs is the rest: off-part movement "
+                  f"{100 * o['median_outside_over_inside_small_parts']:.1f} % vs {100 * g['median_outside_over_inside_small_parts']:.0f} % "
+                  f"(small-part edits) and held drift {o['median_drift_held_std']:.3f} vs {g['median_drift_held_std']:.3f} std. "
+                  + (f"The previous solver (binding step first) needed {ob['mean_steps']:.2f} steps on average for "
+                     f"{ob['median_error']:.1e}; the Jacobian start {o['mean_steps']:.2f}." if ob else ""), ""]
+    elif dd:
+        L += [f"## Off-part movement and error, diagnosed on DEV_SEED {DEV_SEED} (previous session)", "", dd["text"], ""]
     L += ["## Selection variants (DEV_SEED part-mixed group, held-out heads, face D_GE mm, median over heads)", "",
           "| variant | selected | D_GE selected | random same size (mean / best) | beats random | all 38 | none |",
           "|---|---|---|---|---|---|---|"]
@@ -157,25 +228,33 @@ def markdown(res: dict) -> str:
         for p, x in list(v["per_part"].items()) + [("group (face)", v["group"])]:
             L.append(f"| {p} | {x['n_selected']} | {x['selected']:.3f} | {x['all']:.3f} | {x['random_mean']:.3f} / "
                      f"{x['random_best']:.3f} | {100 * x['share_beaten']:.0f} % | {x['none']:.3f} |")
-        L += ["", "Random edits (medians over the edits; error after the linear binding step alone = the paper's "
-                  "mapping, before the Gauss-Newton steps on the head; outside/inside over all edits, over the edits of "
-                  "measurements on eyes/nose/mouth/ears only, and for edits of facial-mask measurements the outside "
-                  "movement that is not the other parts riding along (each part's mean displacement removed)):", "",
-              "| method | edits | median error | p95 error | within 0.1 | binding-step error (std) | median drift held (std) | "
-              "inside mm | outside mm | outside/inside all | small-part edits | mask edits: all / shape | median s/edit | p95 s |",
+        sl = r.get("slopes", {})
+        L += ["", "Random edits (medians over the edits). Error = |achieved - prescribed| after 1 / 2 / 3 Gauss-Newton steps "
+                  "(analytic Jacobian, the same solver for every method); binding step = what the learned linear binding "
+                  "alone leaves (the paper's mapping; not part of the edit) and its slopes' relative difference to the "
+                  "exact Jacobian; drift = largest change of a held measurement (std); outside/inside = mean movement "
+                  "outside every edited part's region and rings over the movement inside the measurement's part cores, "
+                  "over all edits, the edits of measurements on eyes/nose/mouth/ears, and for edits of facial-mask "
+                  "measurements all / beyond each piece's own shift:", "",
+              "| method | edits | after 1 step | after 2 | achieved (≤ 3) | p95 | within 0.1 | binding step (slopes) | "
+              "drift held (std) | outside/inside all | small-part edits | mask edits: all / beyond shift | median s/edit | p95 s |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for k, s in r["summary"].items():
-            s = {"median_binding_error_std": float("nan"), "median_outside_over_inside_small_parts": float("nan"),
-                 "edits_small_parts": "-", "median_outside_over_inside_mask": float("nan"),
-                 "median_outside_shape_over_inside_mask": float("nan"), **s}
-            L.append(f"| {k} | {s['edits']} | {s['median_error']:.5f} | {s['p95_error']:.4f} | {100 * s['within_0.1']:.0f} % | "
-                     f"{s['median_binding_error_std']:.3f} | {s['median_drift_held_std']:.3f} | {s['median_inside_mm']:.3f} | "
-                     f"{s['median_outside_mm']:.4f} | {100 * s['median_outside_over_inside']:.1f} % | "
-                     f"{100 * s['median_outside_over_inside_small_parts']:.2f} % ({s['edits_small_parts']}) | "
-                     f"{100 * s['median_outside_over_inside_mask']:.0f} % / {100 * s['median_outside_shape_over_inside_mask']:.1f} % | "
-                     f"{s['median_seconds']:.3f} | {s['p95_seconds']:.3f} |")
+            sk = sl.get(k.replace(" + correlation", ""))
+            L.append(f"| {k} | {s['edits']} | {s['median_error_step1']:.4f} | {s['median_error_step2']:.5f} | "
+                     f"{s['median_error']:.5f} | {s['p95_error']:.4f} | {100 * s['within_0.1']:.0f} % | "
+                     f"{s['median_binding_error']:.3f} ({sk['relative_difference']:.2f}) | " if sk else
+                     f"| {k} | {s['edits']} | {s['median_error_step1']:.4f} | {s['median_error_step2']:.5f} | "
+                     f"{s['median_error']:.5f} | {s['p95_error']:.4f} | {100 * s['within_0.1']:.0f} % | "
+                     f"{s['median_binding_error']:.3f} | ")
+            L[-1] += (f"{s['median_drift_held_std']:.3f} | {100 * s['median_outside_over_inside']:.1f} % | "
+                      f"{100 * s['median_outside_over_inside_small_parts']:.2f} % ({s['edits_small_parts']}) | "
+                      f"{100 * s['median_outside_over_inside_mask']:.0f} % / {100 * s['median_outside_shape_over_inside_mask']:.1f} % | "
+                      f"{s['median_seconds']:.3f} | {s['p95_seconds']:.3f} |")
         t, q = r["timing"], r["ratios"]
-        L += ["", f"Time per edit (first {t['edits']} edits, ours local): linearised blend {t['linearised_median_s']:.3f} s vs "
+        L += ["", f"Time per edit, same process: ours local {r['summary']['ours local']['median_seconds']:.3f} s median "
+                  f"(p95 {r['summary']['ours local']['p95_seconds']:.3f}), global PCA {t['global_pca_median_s']:.3f} s "
+                  f"(target <= 0.2 s). First {t['edits']} edits, ours local: linearised blend {t['linearised_median_s']:.3f} s vs "
                   f"re-blending {t['reblending_median_s']:.3f} s ({t['speedup']:.1f}x faster; re-blending median error "
                   f"{t['reblending_median_error']:.4f}); ours local / global PCA time {q['time_ours_local_over_global_pca']:.2f}; "
                   f"ours local error / best baseline ({q['best_baseline']}) {q['error_ours_local_over_best_baseline']:.3f}, "
@@ -195,6 +274,9 @@ def main() -> int:
     ap.add_argument("--only", choices=list(GROUPS), default=None,
                     help="run one report group into measure.<group>.json (run the groups in parallel, then --merge)")
     ap.add_argument("--merge", action="store_true", help="merge measure.<group>.json files into measure.json/md")
+    ap.add_argument("--dev-edits", type=int, default=150,
+                    help="random edits of the DEV_SEED step-by-step diagnosis (0: keep the committed one)")
+    ap.add_argument("--dev-only", action="store_true", help="only the DEV_SEED diagnosis, into measure.json/md")
     args = ap.parse_args()
     global ROWS_PATH
     ROWS_PATH = args.rows
@@ -204,7 +286,7 @@ def main() -> int:
         parts_ = [json.loads((OUT / f"measure.{g.replace(' ', '_')}.json").read_text()) for g in GROUPS]
         res = parts_[0]
         prev = json.loads((OUT / "measure.json").read_text()) if (OUT / "measure.json").exists() else {}
-        if prev.get("dev_diagnosis"):      # the DEV_SEED diagnosis of the off-part movement stays
+        if prev.get("dev_diagnosis") and not res.get("dev_diagnosis"):    # the DEV_SEED diagnosis stays
             res["dev_diagnosis"] = prev["dev_diagnosis"]
         for q in parts_[1:]:
             res["groups"].update(q["groups"])
@@ -226,6 +308,15 @@ def main() -> int:
     parts = load_parts(PARTS_FILE, base.n_vertices)
     ms = load_measurements(parts=parts)
     loads = [os.getloadavg()[0]]
+    prev_path = OUT / "measure.json"
+    if args.dev_only:
+        import json
+
+        prev = json.loads(prev_path.read_text())
+        prev["dev_diagnosis"] = dev_diagnosis(base, parts, ms, n, n_val, args.dev_edits)
+        write_json(prev_path, prev)
+        write_text(OUT / "measure.md", markdown(prev))
+        return 0
     if args.reuse_dev:
         import json
 
@@ -238,6 +329,12 @@ def main() -> int:
         dev = dev_variants(base, parts, ms, n, n_val)
     res = {"quick": args.quick, "n": n, "n_val": n_val, "edits": n_edits, "folds": 5, "dev_reused": bool(args.reuse_dev),
            "dev_variants": dev, "groups": {}}
+    if args.dev_edits and not args.only:
+        res["dev_diagnosis"] = dev_diagnosis(base, parts, ms, n, n_val, args.dev_edits)
+    elif prev_path.exists():
+        import json
+
+        res["dev_diagnosis"] = json.loads(prev_path.read_text()).get("dev_diagnosis")
     loads.append(os.getloadavg()[0])
     # the selection settings of the report groups: the best variant on the DEV_SEED group's held-out heads
     best = min(res["dev_variants"], key=lambda k: res["dev_variants"][k]["selected"])

@@ -81,6 +81,10 @@ def test_jacobian_matches_analytic_distance(base, ms):
     u = (P[a] - P[b]) / np.linalg.norm(P[a] - P[b])
     assert np.allclose(J[j, a], u, atol=1e-6) and np.allclose(J[j, b], -u, atol=1e-6)
     assert np.abs(np.delete(J[j], [a, b], axis=0)).max() < 1e-9
+    # every type (distance, arc, angle, inclination, index) against central differences on a perturbed head
+    Q = P + np.random.default_rng(0).normal(0.0, 1.0, P.shape)
+    assert {m.type for m in ms.measurements} == {"distance", "arc", "angle", "inclination", "index"}
+    assert np.abs(ms.jacobian_points(Q) - ms.jacobian_points_fd(Q)).max() < 1e-6   # measured 5e-10
 
 
 def test_landmark_map_reproduces_part_shapes(data, ms):
@@ -143,6 +147,10 @@ def test_edit_reaches_the_request_locally_and_plausibly(base, bound, ms):
     met = edit_metrics(r, ms, hold, space.model.parts.label, space.names, base.face_mask)
     assert abs(r.after[j] - before[j] - 2.0) < 0.01 and met["max_error"] < 0.01
     assert np.abs(r.weights).max() <= 3.0 + 1e-9
+    # Gauss-Newton with the analytic Jacobian from the start: <= 3 steps, each one much closer
+    e = r.step_errors
+    assert abs(e[0] - 2.0) < 1e-9 and 1 <= len(e) - 1 <= 3 and e[-1] < 1e-3
+    assert all(b < 0.2 * a for a, b in zip(e[:-1], e[1:])), e
     nose = space.columns(["nose"])
     assert np.allclose(np.delete(r.weights, nose), 0.0)          # only the nose's coefficients moved
     parts = space.model.parts

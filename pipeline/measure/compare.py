@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 log = logging.getLogger("scan3dmm.measure")
+N_STEPS = 3      # the achieved error is also kept after each of the first solver steps
 
 
 def baseline_spaces(heads_train: np.ndarray, base_vertices, faces, n_coefficients: int, seed: int = 0,
@@ -105,7 +106,8 @@ def random_edits(methods: dict, ms, starts: np.ndarray, names: list[str], parts,
         for i, (h, j, z) in enumerate(plan):
             before = ms.evaluate(V0s[h])
             delta = z * float(ed.scale[j])
-            r = ed.edit(W0[h], {ms.names[j]: before[j] + delta}, start_vertices=V0s[h])
+            r = ed.edit(W0[h], {ms.names[j]: before[j] + delta}, start_vertices=V0s[h], diagnose=True)
+            se = list(r.step_errors) + [r.step_errors[-1]] * N_STEPS     # error before / after each step
             own = list(ms.measurements[j].parts)
             skip = {j} | {ms.index(n) for n in r.propagated}
             held = [k for k in ed.hold if k not in skip and not ed._linked(k, list(skip))]
@@ -125,7 +127,8 @@ def random_edits(methods: dict, ms, starts: np.ndarray, names: list[str], parts,
                          "outside_shape_mm": float(shape.mean()) if outside.any() else 0.0,
                          "mask_edit": "facial_mask" in own, "binding_error": r.binding_error,
                          "binding_error_std": r.binding_error / float(ed.scale[j]),
-                         "seconds": r.seconds, "converged": bool(r.converged)})
+                         **{f"error_step{k}": se[k] for k in range(N_STEPS + 1)},
+                         "steps": len(r.step_errors) - 1, "seconds": r.seconds, "converged": bool(r.converged)})
             if progress_every and (i + 1) % progress_every == 0:
                 log.info("compare: %s %d/%d edits", mname, i + 1, n_edits)
         out[mname] = rows
@@ -151,26 +154,40 @@ def summarise(rows: list[dict]) -> dict:
             "median_drift_held_std": float(np.median(g["drift_held_std"])),
             "median_inside_mm": float(np.median(g["inside_mm"])), "median_outside_mm": float(np.median(g["outside_mm"])),
             "median_outside_over_inside": float(np.median(g["outside_mm"] / inside)),
-            "median_seconds": float(np.median(g["seconds"])), "p95_seconds": float(np.percentile(g["seconds"], 95))}
+            "median_seconds": float(np.median(g["seconds"])), "p95_seconds": float(np.percentile(g["seconds"], 95)),
+            **{f"median_error_step{k}": float(np.median(g[f"error_step{k}"])) for k in range(N_STEPS + 1)
+               if f"error_step{k}" in g},
+            **{f"p95_error_step{k}": float(np.percentile(g[f"error_step{k}"], 95)) for k in range(N_STEPS + 1)
+               if f"error_step{k}" in g},
+            "mean_steps": float(np.mean(g["steps"])) if "steps" in g else float("nan")}
 
 
 def comparison_figure(results: dict):
-    """Matplotlib figure: prescribed vs achieved change (std units), error / drift / outside over
-    inside / time distributions per method (box plots)."""
+    """Matplotlib figure: prescribed vs achieved change, the median error after each solver step
+    per method, error / drift / outside over inside / time distributions per method (box plots)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     labels = list(results)
-    fig, axes = plt.subplots(1, 5, figsize=(20, 4))
+    fig, axes = plt.subplots(1, 6, figsize=(24, 4))
     for lab in labels:
         rs = results[lab]
         axes[0].scatter([r["prescribed"] for r in rs], [r["achieved"] for r in rs], s=4, label=lab, alpha=0.5)
     axes[0].set_xlabel("prescribed change")
     axes[0].set_ylabel("achieved change")
     axes[0].legend(fontsize=6)
-    for ax, key, title in zip(axes[1:], ("error", "drift_held_std", "ratio", "seconds"),
+    ax = axes[1]
+    for lab in labels:
+        rs = results[lab]
+        ks = [k for k in range(N_STEPS + 1) if f"error_step{k}" in rs[0]]
+        if ks:
+            ax.plot(ks, [max(float(np.median([r[f"error_step{k}"] for r in rs])), 1e-7) for k in ks], "o-", label=lab)
+    ax.set_yscale("log")
+    ax.set_xlabel("Gauss-Newton step")
+    ax.set_title("median |achieved - prescribed| after each step (log)", fontsize=8)
+    for ax, key, title in zip(axes[2:], ("error", "drift_held_std", "ratio", "seconds"),
                               ("|achieved - prescribed|", "max drift of held (std)", "outside / inside movement",
                                "seconds per edit")):
         data = [[(r["outside_mm"] / max(r["inside_mm"], 1e-12)) if key == "ratio" else

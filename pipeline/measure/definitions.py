@@ -11,7 +11,7 @@ landmark vertices (iBUG-68 or ear landmarks, ``models/base/measurements.json``),
 
 Each measurement belongs to the part(s) whose core holds its landmark vertices (``Parts.label``),
 so it is bound to those parts' coefficients (section 4.3). Evaluation is vectorised over a
-leading batch axis of point sets, which is what the editor's finite-difference Jacobian needs.
+leading batch axis of point sets; the Jacobian w.r.t. the points is analytic (``jacobian_points``).
 Written by hand: the measurement set is the thesis's (after Farkas); nothing here is a library's.
 """
 from __future__ import annotations
@@ -196,9 +196,67 @@ class MeasurementSet:
         """Measurements (..., J) of heads (..., N, 3) in the base frame."""
         return self.evaluate_points(self.points(vertices))
 
-    def jacobian_points(self, P: np.ndarray, eps: float = 1e-4) -> np.ndarray:
-        """d measurement / d point coordinates (J, n_points, 3) at P, central differences
-        (every measurement is smooth away from degenerate point sets)."""
+    def jacobian_points(self, P: np.ndarray) -> np.ndarray:
+        """d measurement / d point coordinates (J, n_points, 3) at P, analytic (chain rule per
+        type; every measurement is smooth away from degenerate point sets):
+
+            distance     d|p_a - p_b| = u . (dp_a - dp_b),  u = (p_a - p_b) / |p_a - p_b|
+            arc          the sum of its segments' distance rows
+            angle        theta = acos(c), c = u.v / (|u||v|), u = p_a - p_m, v = p_c - p_m:
+                         dtheta/du = -(v/(|u||v|) - c u/|u|^2) / sin(theta)  (deg: x 180/pi),
+                         likewise for v, and p_m gets -(dtheta/du + dtheta/dv)
+            inclination phi = atan2(dy, |dx|), d = p_b - p_a: dphi/d(dy) = |dx| / r^2,
+                         dphi/d(dx) = -sign(dx) dy / r^2, r^2 = dx^2 + dy^2  (deg)
+            index        100 n / d: (100 / d) dn - (100 n / d^2) dd  (quotient rule, in order)
+
+        ``jacobian_points_fd`` is the central-difference check."""
+        P = np.asarray(P, float)
+        J = np.zeros((len(self.measurements),) + P.shape)
+        q = self._plan()
+        by = q["by"]
+        a, b = q["distance"]
+        if len(a):
+            d = P[a] - P[b]
+            u = d / np.linalg.norm(d, axis=-1, keepdims=True)
+            np.add.at(J, (by["distance"], a), u)
+            np.add.at(J, (by["distance"], b), -u)
+        a, b, S = q["arc"]
+        if len(a):
+            d = P[b] - P[a]
+            u = d / np.linalg.norm(d, axis=-1, keepdims=True)
+            js = by["arc"][S.argmax(axis=1)]            # the arc of each segment
+            np.add.at(J, (js, b), u)
+            np.add.at(J, (js, a), -u)
+        a, m, c = q["angle"]
+        if len(a):
+            u, v = P[a] - P[m], P[c] - P[m]
+            nu, nv = np.linalg.norm(u, axis=-1, keepdims=True), np.linalg.norm(v, axis=-1, keepdims=True)
+            cos = np.clip((u * v).sum(-1, keepdims=True) / (nu * nv), -1.0, 1.0)
+            sin = np.maximum(np.sqrt(1.0 - cos ** 2), 1e-12)
+            k = -np.degrees(1.0) / sin
+            du = k * (v / (nu * nv) - cos * u / nu ** 2)
+            dv = k * (u / (nu * nv) - cos * v / nv ** 2)
+            np.add.at(J, (by["angle"], a), du)
+            np.add.at(J, (by["angle"], c), dv)
+            np.add.at(J, (by["angle"], m), -(du + dv))
+        a, b = q["inclination"]
+        if len(a):
+            d = P[b] - P[a]
+            r2 = np.maximum(d[:, 0] ** 2 + d[:, 1] ** 2, 1e-24)
+            g = np.zeros_like(d)
+            g[:, 0] = -np.sign(d[:, 0]) * d[:, 1] / r2
+            g[:, 1] = np.abs(d[:, 0]) / r2
+            g *= np.degrees(1.0)
+            np.add.at(J, (by["inclination"], b), g)
+            np.add.at(J, (by["inclination"], a), -g)
+        if q["index"]:
+            m = self.evaluate_points(P)
+            for j, num, den in q["index"]:   # in definition order: an index may use an earlier index
+                J[j] = 100.0 / m[den] * J[num] - 100.0 * m[num] / m[den] ** 2 * J[den]
+        return J
+
+    def jacobian_points_fd(self, P: np.ndarray, eps: float = 1e-4) -> np.ndarray:
+        """The central-difference Jacobian (J, n_points, 3) at P (check of ``jacobian_points``)."""
         P = np.asarray(P, float)
         n = P.size
         E = np.eye(n).reshape(n, *P.shape) * eps

@@ -24,11 +24,17 @@ plausible range |w| <= ``max_sigma``:
 (s_j the measurement's spread over the training heads; rho = 1000 makes S near hard
 constraints; pi = ``propagate_weight``, lambda = ``hold_weight``; w_ref = w0, plus the global
 followers' MAP change). A bounded linear least-squares problem per step (scipy ``lsq_linear``).
-Step 0 linearises m with the learned binding (the paper's linear mapping, ``method="binding"``).
-``method="linear"`` (default) then takes Gauss-Newton steps on the exact measurement of the
-*linearised blended* head V(w) = V0 + (w - w0) G (``subspace.linear_blend_basis``: one sparse
-LU of the blend system, factorised when the editor is built): the head it returns is exactly the
-one its measurements are solved on, and an edit costs a few small dense solves. By default
+``method="linear"`` (default) solves it by Gauss-Newton (at most ``max_steps``, default 3) on
+the exact measurement of the *linearised blended* head V(w) = V0 + (w - w0) G
+(``subspace.linear_blend_basis``: one sparse LU of the blend system, factorised when the editor
+is built), with the analytic Jacobian dm/dw = dm/dP . dP/dw (``MeasurementSet.jacobian_points``,
+the chain rule through the blend's landmark rows, which are linear in w): the head it returns is
+exactly the one its measurements are solved on, and an edit costs a few small dense solves.
+``start="binding"`` (and ``method="binding"``, the paper's linear mapping alone) takes the
+learned binding (m ~= c + B w, section 4.3) as the first step instead: it maps each part's
+coefficients of per-part-aligned heads to measurements and misses the blend's effect on the
+landmarks (0.59 mm left after it on a DEV_SEED group, global PCA 0.12), which the Jacobian steps
+then remove. By default
 (``pin_blend``) the linearised blend keeps each small part's change inside its own core and
 transition rings (everything else pinned, Dirichlet): the model's full blend would carry a nose
 change into the eyes' and mouth's cores through their overlapping rings (the free vertices of
@@ -68,7 +74,8 @@ class EditResult:
     start: np.ndarray | None = None                # (N, 3) the start head
     parts: tuple = ()                              # parts whose coefficients moved
     propagated: dict = field(default_factory=dict)   # eq. 4.11 targets (name -> value)
-    binding_error: float = float("nan")            # max |requested error| after step 0 (the linear binding alone)
+    binding_error: float = float("nan")            # max |requested error| after the linear binding step alone
+    step_errors: list = field(default_factory=list)  # max |requested error| before / after each Gauss-Newton step
 
 
 def parse_edit(spec: str, current: float, unit: str) -> tuple[str, float]:
@@ -111,9 +118,11 @@ class FaceEditor:
     def __init__(self, space, measurements, binding, hold=(), mode: str = "local", correlate: bool = False,
                  min_correlation: float = 0.5, propagate_weight: float = 30.0, hold_weight: float = 3.0,
                  max_sigma: float = 3.0, tol: float = 0.01, max_blends: int = 8, method: str = "linear",
-                 pin_blend: bool = True):
+                 pin_blend: bool = True, start: str = "jacobian", max_steps: int = 3):
         if method not in ("linear", "refine", "binding"):
             raise ValueError(f"method {method!r}: 'linear', 'refine' or 'binding'")
+        if start not in ("jacobian", "binding"):
+            raise ValueError(f"start {start!r}: 'jacobian' or 'binding'")
         if mode not in ("local", "global"):
             raise ValueError(f"mode {mode!r}: 'local' or 'global'")
         self.space, self.ms, self.binding = space, measurements, binding
@@ -122,6 +131,7 @@ class FaceEditor:
         self.min_correlation, self.propagate_weight = min_correlation, propagate_weight
         self.hold_weight, self.max_sigma, self.tol = hold_weight, max_sigma, tol
         self.max_blends, self.method = max_blends, method
+        self.start, self.max_steps = start, int(max_steps)
         self.scale = binding.scale_
         self.correlation = getattr(binding, "correlation_", None)
         if self.correlate and self.correlation is None:
@@ -230,10 +240,12 @@ class FaceEditor:
         dw[cols] = res.x
         return dw
 
-    def edit(self, w0: np.ndarray, targets: dict, start_vertices: np.ndarray | None = None) -> EditResult:
+    def edit(self, w0: np.ndarray, targets: dict, start_vertices: np.ndarray | None = None,
+             diagnose: bool = False) -> EditResult:
         """Edit the head with coefficients ``w0`` (its head ``start_vertices``, default
         ``space.generate(w0)``) so the named measurements reach ``targets`` (name -> value in
-        the measurement's unit)."""
+        the measurement's unit). ``diagnose``: also compute, after the timed edit, the error the
+        linear binding step alone would leave (``binding_error``)."""
         t0 = time.perf_counter()
         w0 = np.asarray(w0, float)
         V0 = np.asarray(start_vertices if start_vertices is not None else self.space.generate(w0), float)
@@ -248,28 +260,41 @@ class FaceEditor:
         P0 = self.ms.points(V0)
         Jm = self.jacobian_at(P0)
         H = self._held(S, P, cols, Jm)
-        # step 0: the learned linear binding (the paper's mapping), from the followers' start
+        err = (lambda m: float(np.abs(m[S] - t_S).max()) if len(S) else 0.0)   # noqa: E731
+        solve = (lambda w, m, Jm: self._solve(w, w_ref, cols, S, t_S - m[S], P,   # noqa: E731
+                                              t_P - m[P] if P else [], H, before[H] - m[H], Jm))
+        # the start: the global followers' MAP change (w_ref), within the plausible range
         w = np.clip(w_ref, -self.max_sigma, self.max_sigma)
-        m = self.ms.evaluate_points(self._points(P0, w, w0))
-        w = w + self._solve(w, w_ref, cols, S, t_S - m[S], P, t_P - m[P] if P else [], H, before[H] - m[H],
-                            self.binding.coef_)
-        m = self.ms.evaluate_points(self._points(P0, w, w0))
-        binding_error = float(np.abs(m[S] - t_S).max()) if len(S) else 0.0
-        if self.method != "binding":    # Gauss-Newton on the linearised blended head
-            for _ in range(8):
+        w_start = w
+        Pw = self._points(P0, w, w0)
+        m = self.ms.evaluate_points(Pw)
+        steps, binding_error = [err(m)], float("nan")
+        if self.start == "binding" or self.method == "binding":
+            # the learned linear binding (the paper's mapping) as the first step
+            w = w + solve(w, m, self.binding.coef_)
+            Pw = self._points(P0, w, w0)
+            m = self.ms.evaluate_points(Pw)
+            binding_error = err(m)
+            steps.append(binding_error)
+        if self.method != "binding":
+            # Gauss-Newton on the linearised blended head: dm/dw = dm/dP (analytic,
+            # MeasurementSet.jacobian_points) . dP/dw (the blend's landmark rows, linear)
+            for _ in range(self.max_steps):
+                if steps[-1] < 0.1 * self.tol:
+                    break
+                if not np.array_equal(w, w0):
+                    Jm = self.jacobian_at(Pw)
+                dw = solve(w, m, Jm)
+                w = w + dw
                 Pw = self._points(P0, w, w0)
                 m = self.ms.evaluate_points(Pw)
-                if np.abs(m[S] - t_S).max() < 0.1 * self.tol and _ > 0:
-                    break
-                Jm = self.jacobian_at(Pw)
-                dw = self._solve(w, w_ref, cols, S, t_S - m[S], P, t_P - m[P] if P else [], H, before[H] - m[H], Jm)
-                w = w + dw
+                steps.append(err(m))
                 if np.abs(dw).max() < 1e-6:
                     break
         moved = np.flatnonzero(w != w0)     # a local edit moves few columns: sum only those of G
         V = V0 + np.tensordot((w - w0)[moved], self.G[moved], axes=1)
         after = self.measure(V)
-        blends, iters = 0, 1
+        blends, iters = 0, len(steps) - 1
         hist = [float(np.abs(after[S] - t_S).max())]
         if self.method == "refine":
             # Broyden on the true blended head: start from the linearised-blend Jacobian,
@@ -296,10 +321,16 @@ class FaceEditor:
                 blends += 1
                 hist.append(float(np.abs(after[S] - t_S).max()))
                 log.debug("edit: blend %d, max requested error %.4f", blends, hist[-1])
+        seconds = time.perf_counter() - t0
+        if diagnose and np.isnan(binding_error):
+            # what the paper's linear binding step alone would reach from the same start (not timed)
+            wb = w_start + solve(w_start, self.ms.evaluate_points(self._points(P0, w_start, w0)), self.binding.coef_)
+            binding_error = err(self.ms.evaluate_points(self._points(P0, wb, w0)))
         res = EditResult(weights=w, vertices=V, before=before, after=after, targets=dict(targets), iterations=iters,
-                         blends=blends, seconds=time.perf_counter() - t0, converged=hist[-1] <= self.tol, history=hist,
+                         blends=blends, seconds=seconds, converged=hist[-1] <= self.tol, history=hist,
                          start=V0, parts=tuple(pl["parts"]),
-                         propagated={self.ms.names[j]: float(t) for j, t in zip(P, t_P)}, binding_error=binding_error)
+                         propagated={self.ms.names[j]: float(t) for j, t in zip(P, t_P)}, binding_error=binding_error,
+                         step_errors=steps)
         return res
 
     def direction(self, name: str, w0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -2,6 +2,9 @@
 ``pipeline.core.render`` through the model stage's ``colored_views``)."""
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 
@@ -200,10 +203,46 @@ def write_binding_report(path, group: str, ms, res, space, model_ks, edits=(), e
                  "part's region and rings (face vertices).")
         rep.table(pd.DataFrame([{"method": k, **summarise(v)} for k, v in comparison.items()]))
         rep.matplotlib(comparison_figure(comparison), caption="random edits per method", width=1200)
+    bench_comparison(rep)
     rep.section("Measurement definitions")
     rep.text("After Farkas (1994); landmark points are means of iBUG-68 / ear landmark vertices of the base mesh.")
     rep.table(pd.DataFrame(ms.table()))
     rep.write(path)
+
+
+BENCH_DIR = Path(__file__).resolve().parents[2] / "reports" / "bench"
+
+
+def bench_comparison(rep, bench_dir: Path = BENCH_DIR) -> bool:
+    """The 1,000-edit comparison of ``scripts/bench_measure.py`` (thesis Fig. 4.17: synthetic groups
+    of 60 heads, REPORT_SEED, every method with the same binding and solver) as a report section:
+    its summary table and plots per bench group, read from ``bench_dir/measure.json`` and
+    ``measure_<group>.png``. A demo group has too few heads for 1,000 meaningful edits, so the
+    report shows the committed benchmark beside its own random edits. False (and a note) when the
+    benchmark files are not there (an installed package without the repository's reports)."""
+    path = Path(bench_dir) / "measure.json"
+    rep.section("1,000 random edits per method (scripts/bench_measure.py)")
+    if not path.exists():
+        rep.text(f"{path}: not found (the benchmark's results live in the repository's reports/bench).")
+        return False
+    res = json.loads(path.read_text())
+    rep.text(f"{res['edits']} random edits per group on {res['n_val']} held-out heads of synthetic groups of "
+             f"{res['n']} heads (REPORT_SEED), the same binding code and Gauss-Newton solver for every method; "
+             "errors in mm or deg after 1 step and at the stop (<= 3 steps), drift of the held measurements in std, "
+             "outside/inside movement for edits of eye/nose/mouth/ear measurements and of facial-mask ones "
+             "(beyond each piece's own shift). Full tables: reports/bench/measure.md.")
+    keys = {"median_error_step1": "error after 1 step", "median_error": "achieved error", "p95_error": "p95 error",
+            "median_drift_held_std": "drift held (std)", "median_outside_over_inside_small_parts": "outside/inside small parts",
+            "median_outside_shape_over_inside_mask": "outside/inside mask (beyond shift)", "median_seconds": "s / edit"}
+    for g, r in res["groups"].items():
+        rows = [{"method": k, **{v: s.get(q, float("nan")) for q, v in keys.items()}} for k, s in r["summary"].items()]
+        rep.text(f"Group '{g}' ({r['n_train']} training / {r['n_val']} held-out heads, {len(r['selected'])} selected "
+                 f"measurements):")
+        rep.table(pd.DataFrame(rows), float_format="{:.4f}")
+        png = Path(bench_dir) / f"measure_{g.replace(' ', '_')}.png"
+        if png.exists():
+            rep.image(png, caption=f"{res['edits']} random edits per method, group '{g}'", width=1200)
+    return True
 
 
 def write_edit_report(path, ms, res, metrics, hold, faces) -> None:
