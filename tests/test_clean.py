@@ -297,19 +297,38 @@ def test_array_repair_steps_on_a_sphere():
     F = np.vstack([F, [n, F[0, 1], F[0, 2]], [n + 1, F[1, 1], F[1, 2]], F[3], [n + 2, n + 3, n + 4], fin])
     a = S.ScanArrays(V, F)
     assert S.merge_vertices(a, 1e-4) == 2
+    assert a.found["duplicate_vertices"] == 1      # the exact copy; the 5e-5 mm one only by tolerance
     assert S.remove_bad_faces(a) == {"repeated_vertex": 0, "zero_area": 0, "duplicate": 3}
     assert S.remove_non_manifold(a)[0] == 3       # the fin and the two faces it shares the edge with
+    _assert_topology_is_fresh(a)                  # kept up to date (faces removed), not re-sorted
     a.drop_unreferenced()
+    _assert_topology_is_fresh(a)                  # vertices renumbered
     assert S.remove_small_components(a, 0.1) == 1
     assert a.drop_unreferenced() == 3             # the floating triangle's
+    _assert_topology_is_fresh(a)
     topo = edge_topology(a.F, len(a.V))
     assert topo["inconsistent_normals"] > 0
-    assert S.orient_coherently(a, topo) == 1032   # the smaller class flipped back
-    topo = edge_topology(a.F, len(a.V))
-    assert topo["inconsistent_normals"] == 0
-    assert S.close_small_holes(a, 60.0, topo) == 2   # the small hole and the fin's, not the opening
+    assert S.orient_coherently(a) == 1032   # the smaller class flipped back
+    _assert_topology_is_fresh(a)                  # faces flipped
+    assert a.topology()["inconsistent_normals"] == 0
+    assert S.close_small_holes(a, 60.0) == 2   # the small hole and the fin's, not the opening
+    _assert_topology_is_fresh(a)                  # faces added (new edges inserted)
     q = count_defects(a.V, a.F, max_hole_mm=60.0)
     for k in DEFECT_CLASSES:
         if k != "small_holes":
             assert q[k] == 0, (k, q[k])
     assert q["holes"] == 1 and q["components"] == 1 and not _mostly_inward(a.V, a.F)
+
+
+def _assert_topology_is_fresh(a):
+    """The topology ``ScanArrays`` keeps up to date equals a fresh ``edge_topology`` of its faces:
+    the same counts and masks, and per half-edge the same edge (vertex pair) and face count."""
+    from pipeline.clean.repair import edge_topology
+
+    kept, fresh = a.topology(), edge_topology(a.F, len(a.V))
+    for k in ("non_manifold_edges", "non_manifold_vertices", "inconsistent_normals"):
+        assert kept[k] == fresh[k], k
+    for k in ("conflict_faces", "deg_v", "nm_vertex"):
+        np.testing.assert_array_equal(kept[k], fresh[k], err_msg=k)
+    np.testing.assert_array_equal(kept["ue"][kept["inv"]], fresh["ue"][fresh["inv"]])
+    np.testing.assert_array_equal(kept["count"][kept["inv"]], fresh["count"][fresh["inv"]])

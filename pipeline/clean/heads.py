@@ -38,16 +38,17 @@ class HeadComponents:
 
 
 def head_components(V: np.ndarray, F: np.ndarray, min_extent_mm: float = 120.0,
-                    min_area_fraction: float = 0.25) -> HeadComponents:
+                    min_area_fraction: float = 0.25, components: tuple[int, np.ndarray] | None = None) -> HeadComponents:
     """Components that could each be a head: bounding diagonal >= ``min_extent_mm`` (a face
     scan is ~150-250 mm across) and area >= ``min_area_fraction`` of the largest component's
-    (junk and detached ears or hair are far smaller). ``V`` in mm."""
+    (junk and detached ears or hair are far smaller). ``V`` in mm; ``components``: the
+    ``vertex_components`` of ``F`` when the caller has them."""
     from .repair import _face_areas, vertex_components
 
-    V, F = np.asarray(V, float), np.asarray(F, np.int64)
+    V, F = np.asarray(V, float), np.asarray(F)
     if len(F) == 0:
         return HeadComponents([], np.zeros(0), np.zeros(0))
-    ncomp, vlab = vertex_components(F, len(V))
+    ncomp, vlab = components if components is not None else vertex_components(F, len(V))
     flab = vlab[F[:, 0]]
     area = np.bincount(flab, weights=_face_areas(V, F), minlength=ncomp)
     cand = np.flatnonzero(area >= min_area_fraction * area.max())   # few: extents only for these

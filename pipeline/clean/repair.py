@@ -178,48 +178,114 @@ def hole_outline_mm(V: np.ndarray, bnd: np.ndarray, loop: np.ndarray, per: np.nd
 
 
 def edge_topology(F: np.ndarray, n_vertices: int) -> dict:
-    """Edge-based topology of a face list in one ``np.unique`` of the undirected edge keys:
-    ``non_manifold_edges`` (> 2 faces), ``non_manifold_vertices`` (a manifold vertex has as many
-    interior edges as faces, or two boundary edges and one interior edge fewer than faces),
-    ``conflict_faces`` (faces on an interior edge both faces traverse the same way) and the
-    arrays (``inv``, ``count``, unique edges ``ue``) the callers reuse."""
+    """Edge-based topology of a face list in one ``np.unique`` of the undirected edge keys
+    (``edge_arrays``): ``non_manifold_edges`` (> 2 faces), ``non_manifold_vertices`` (a manifold
+    vertex has as many interior edges as faces, or two boundary edges and one interior edge
+    fewer than faces), ``conflict_faces`` (faces on an interior edge both faces traverse the same
+    way) and the arrays (``inv`` edge id per half-edge, ``count`` faces per edge, unique edges
+    ``ue``) the callers reuse (``topology_from``)."""
+    F = _index_array(F)
+    return topology_from(F, n_vertices, *edge_arrays(F))
+
+
+def edge_arrays(F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The undirected edges of a face list by one sort of their int64 keys: ``(ue, inv, count)``,
+    the unique edges (lo, hi) in lexicographic order, the edge id of each half-edge (3 per face,
+    in face order: (v0, v1), (v1, v2), (v2, v0)) and the number of faces on each edge. The sort is
+    the only O(n log n) part of the topology: after a repair step changes some faces,
+    ``edges_keep_faces`` / ``edges_add_faces`` / ``edges_flip_faces`` / ``edges_renumber`` bring
+    these arrays up to date in linear passes (gathers, ``np.bincount``) instead of sorting again."""
     F = _index_array(F)
     E = _edges(F)
     base = int(E.max()) + 1 if len(E) else 1
     keys = _undirected_keys(E)
+    del E
     ukeys, inv, ecnt = np.unique(keys, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    ue = np.c_[ukeys // base, ukeys % base]
+    del keys
+    ue = np.empty((len(ukeys), 2), np.int32 if base < 2**31 else np.int64)
+    ue[:, 0] = ukeys // base
+    ue[:, 1] = ukeys % base
+    del ukeys
+    return ue, inv.ravel().astype(np.int32 if len(ue) < 2**31 else np.int64), ecnt
+
+
+def topology_from(F: np.ndarray, n_vertices: int, ue: np.ndarray, inv: np.ndarray, ecnt: np.ndarray) -> dict:
+    """The counts and masks of ``edge_topology`` from the edge arrays (``edge_arrays``; edges
+    with 0 faces are allowed: left by removed faces until ``edges_renumber`` drops them)."""
     deg_v = np.bincount(F.ravel(), minlength=n_vertices)
     k_int = np.bincount(ue[ecnt == 2].ravel(), minlength=n_vertices)
     k_bnd = np.bincount(ue[ecnt == 1].ravel(), minlength=n_vertices)
     nm_v = (deg_v > 0) & (((k_bnd == 0) & (k_int != deg_v)) | (k_bnd > 2) | ((k_bnd == 2) & (k_int != deg_v - 1)))
-    del keys
-    s = np.bincount(inv[E[:, 0] < E[:, 1]], minlength=len(ukeys))   # half-edges running low -> high
+    del k_int, k_bnd
+    low = np.empty((len(F), 3), bool)                 # half-edges running low -> high
+    np.less(F[:, 0], F[:, 1], out=low[:, 0])
+    np.less(F[:, 1], F[:, 2], out=low[:, 1])
+    np.less(F[:, 2], F[:, 0], out=low[:, 2])
+    s = np.bincount(inv[low.ravel()], minlength=len(ecnt))
+    del low
     bad_edge = (ecnt == 2) & (s != 1)
+    n_bad = int(bad_edge.sum())
+    conflict = np.unique(np.flatnonzero(bad_edge[inv]) // 3) if n_bad else np.zeros(0, np.int64)
     return {"non_manifold_edges": int((ecnt > 2).sum()), "non_manifold_vertices": int(nm_v.sum()),
-            "inconsistent_normals": int(bad_edge.sum()),
-            "conflict_faces": np.unique(np.flatnonzero(bad_edge[inv]) // 3),
+            "inconsistent_normals": n_bad, "conflict_faces": conflict,
             "inv": inv, "count": ecnt, "ue": ue, "deg_v": deg_v, "nm_vertex": nm_v}
 
 
-def manifold_faces(F: np.ndarray, n_vertices: int, passes: int = 3) -> np.ndarray:
-    """Mask of the faces to keep so that no edge has more than two faces and every vertex's
-    faces form one fan: faces on a non-manifold edge or at a non-manifold vertex are dropped
-    (the same rule as the clean repair, ``_repair_elements``), repeated while dropping them
-    creates new pinches (at most ``passes`` times). Edge topology by ``edge_topology``."""
-    F = _index_array(F)
-    keep = np.ones(len(F), bool)
-    for _ in range(passes):
-        idx = np.flatnonzero(keep)
-        if len(idx) == 0:
-            break
-        topo = edge_topology(F[idx], n_vertices)
-        bad = (topo["count"][topo["inv"]] > 2).reshape(-1, 3).any(axis=1) | topo["nm_vertex"][F[idx]].any(axis=1)
-        if not bad.any():
-            break
-        keep[idx[bad]] = False
-    return keep
+def edges_keep_faces(edges: tuple, keep: np.ndarray) -> tuple:
+    """``edge_arrays(F[keep])`` from ``edges = edge_arrays(F)`` without a sort: the kept faces'
+    half-edges keep their edge ids, the face counts are recounted (``np.bincount``); edges left
+    without faces stay (count 0) until ``edges_renumber``."""
+    ue, inv, cnt = edges
+    inv = inv.reshape(-1, 3)[keep].ravel()
+    return ue, inv, np.bincount(inv, minlength=len(cnt))
+
+
+def edges_renumber(edges: tuple, rank: np.ndarray) -> tuple:
+    """The edge arrays after the vertices were renumbered by an order-keeping map ``rank``
+    (``ScanArrays.drop_unreferenced``: old id -> new id, increasing on the kept vertices): the
+    edges without faces are dropped and the others renamed; a monotone renaming keeps the
+    edges' lexicographic order, so ``ue`` stays sorted (``edges_add_faces`` relies on it)."""
+    ue, inv, cnt = edges
+    live = cnt > 0
+    eid = (np.cumsum(live) - 1).astype(inv.dtype)
+    return rank[ue[live]].astype(ue.dtype), eid[inv], cnt[live]
+
+
+def edges_flip_faces(edges: tuple, flip: np.ndarray) -> tuple:
+    """The edge arrays after the faces in ``flip`` (mask) were reversed (a, b, c) -> (a, c, b):
+    their half-edges (ab, bc, ca) become (ac, cb, ba), the same edges in reverse order."""
+    ue, inv, cnt = edges
+    inv = inv.reshape(-1, 3).copy()
+    inv[flip] = inv[flip][:, ::-1]
+    return ue, inv.ravel(), cnt
+
+
+def edges_add_faces(edges: tuple, F_new: np.ndarray, n_vertices: int) -> tuple:
+    """The edge arrays after the faces ``F_new`` were appended (``ue`` sorted: after
+    ``edge_arrays`` or ``edges_renumber``, or with only count-0 edges of removed faces since):
+    the new half-edges are looked up in the sorted edge keys (``np.searchsorted``), the edges not
+    there inserted in order and the old edge ids shifted past them; linear in the mesh."""
+    ue, inv, cnt = edges
+    n = max(int(n_vertices), 1)
+    En = _edges(np.asarray(F_new))
+    kn = np.minimum(En[:, 0], En[:, 1]).astype(np.int64) * n + np.maximum(En[:, 0], En[:, 1])
+    uk = ue[:, 0].astype(np.int64) * n + ue[:, 1]
+    pos = np.searchsorted(uk, kn)
+    found = pos < len(uk)
+    found[found] = uk[pos[found]] == kn[found]
+    missing = np.unique(kn[~found])
+    if len(missing):
+        at = np.searchsorted(uk, missing)
+        uk = np.insert(uk, at, missing)
+        shift = np.zeros(len(ue) + 1, np.int64)
+        np.add.at(shift, at, 1)
+        inv = (inv + np.cumsum(shift)[inv]).astype(inv.dtype)
+        ue = np.empty((len(uk), 2), ue.dtype)
+        ue[:, 0] = uk // n
+        ue[:, 1] = uk % n
+        pos = np.searchsorted(uk, kn)
+    inv = np.concatenate([inv, pos.astype(inv.dtype)])
+    return ue, inv, np.bincount(inv, minlength=len(ue))
 
 
 def count_defects(V: np.ndarray, F: np.ndarray, min_component_fraction: float = 0.1,
@@ -253,28 +319,46 @@ def count_defects(V: np.ndarray, F: np.ndarray, min_component_fraction: float = 
     out["degenerate_faces"] = int(deg.sum())
     good = Fm[~deg]
     del Fm, deg
-    srt = np.sort(good, axis=1).astype(np.int64)
-    # (a, b, c) -> one int64 in two steps ((a, b) pair id, then c): n**3 overflows int64 at 2M vertices
-    _, pair = np.unique(srt[:, 0] * n + srt[:, 1], return_inverse=True)
-    _, first_f = np.unique(pair.ravel() * n + srt[:, 2], return_index=True)
-    del srt, pair
+    first_f = duplicate_face_first(good, n)
     out["duplicate_faces"] = int(len(good) - len(first_f))
-    good = good[np.sort(first_f)]
+    good = good[first_f]
     del first_f
-    topo = edge_topology(good, n)
-    out["non_manifold_edges"] = topo["non_manifold_edges"]
-    out["non_manifold_vertices"] = topo["non_manifold_vertices"]
-    out["inconsistent_normals"] = topo["inconsistent_normals"]
-    used = topo["deg_v"] > 0
-    manifold = good if out["non_manifold_edges"] == 0 else good[(topo["count"][topo["inv"]] <= 2).reshape(-1, 3).all(axis=1)]
-    bnd, loop, per, _ = boundary_loop_stats(Vm, manifold, topo if manifold is good else None)
-    del topo, manifold          # the edge arrays (~1 GB at 10M faces) before the component pass
     referenced = np.zeros(len(V), bool)
     referenced[F.ravel()] = True
     out["unreferenced_vertices"] = int((~referenced).sum())
-    if len(good):
-        ncomp, lab = vertex_components(good, n)
-        lo, hi = component_bounds(lab[used], Vm[used], ncomp)
+    del referenced
+    out.update(topology_counts(Vm, good, edge_topology(good, n), min_component_fraction, max_hole_mm, to_mm))
+    return {k: out[k] for k in QA_ORDER if k in out}
+
+
+QA_ORDER = ["duplicate_vertices", "degenerate_faces", "duplicate_faces", "non_manifold_edges", "non_manifold_vertices",
+            "inconsistent_normals", "unreferenced_vertices", "floating_components", "components", "holes",
+            "small_holes", "largest_boundary_mm"]
+
+
+def topology_counts(V: np.ndarray, F: np.ndarray, topo: dict, min_component_fraction: float = 0.1,
+                    max_hole_mm: float | None = None, to_mm: float = 1.0,
+                    components: tuple[int, np.ndarray] | None = None) -> dict:
+    """The defect counts that follow from the edge topology ``topo = edge_topology(F)`` (``F``
+    free of repeated-index, zero-area and duplicate faces; ``V`` in file units, ``to_mm``
+    converts): non-manifold edges and vertices, inconsistent normals (``count_defects``), the
+    components and the floating ones (``vertex_components``; ``components`` when the caller has
+    them), the boundary loops on the edge-manifold faces (``holes``, ``small_holes``,
+    ``largest_boundary_mm``). No sort: the topology's arrays are reused (the manifold faces'
+    edge counts by one ``np.bincount``)."""
+    out = {"non_manifold_edges": topo["non_manifold_edges"], "non_manifold_vertices": topo["non_manifold_vertices"],
+           "inconsistent_normals": topo["inconsistent_normals"]}
+    used = topo["deg_v"] > 0
+    if topo["non_manifold_edges"] == 0:
+        bnd, loop, per, _ = boundary_loop_stats(V, F, topo)
+    else:   # the boundary of the faces on no non-manifold edge: their own edge counts
+        ok = (topo["count"][topo["inv"]] <= 2).reshape(-1, 3).all(axis=1)
+        inv = topo["inv"].reshape(-1, 3)[ok].ravel()
+        bnd, loop, per, _ = boundary_loop_stats(V, F[ok], {"inv": inv, "count": np.bincount(inv, minlength=len(topo["count"]))})
+        del ok, inv
+    if len(F):
+        ncomp, lab = components if components is not None else vertex_components(F, len(V))
+        lo, hi = component_bounds(lab[used], V[used], ncomp)
         present = np.isfinite(lo[:, 0])
         diag = np.linalg.norm(hi[present] - lo[present], axis=1)
         out["floating_components"] = int((diag < min_component_fraction * diag.max()).sum())
@@ -285,7 +369,7 @@ def count_defects(V: np.ndarray, F: np.ndarray, min_component_fraction: float = 
     out["holes"] = int(len(per))
     if max_hole_mm is not None:
         longest = per.max() if len(per) else 0.0
-        size = hole_outline_mm(Vm * to_mm, bnd, loop, per)
+        size = hole_outline_mm(V * to_mm if to_mm != 1.0 else V, bnd, loop, per)
         out["small_holes"] = int(((size < max_hole_mm) & (per < longest)).sum())
     out["largest_boundary_mm"] = round(float(per.max()), 1) if len(per) else 0.0
     return out
@@ -327,44 +411,35 @@ def clean_scan(path: str, params: CleanParams | None = None):
             unit_note = unit_warning(size, unit)
             if unit_note:
                 log.warning("%s: %s", path, unit_note)
-    with S.step(mesh, "count_before"):
-        before = count_defects(mesh.V, mesh.F, params.min_component_fraction, params.max_hole_mm, to_mm)
     log.info("%s: %d vertices, %d faces, unit %s (size %.3g -> %.0f mm)", path, n_raw[0], n_raw[1], unit, size,
              size * to_mm)
     if to_mm != 1.0:
         mesh.V *= to_mm
     repair = True
-    topo = None
+    before = None
     for it in range(8):  # closing holes can create new small defects: repeat until clean
         if repair:
-            topo = _repair_elements(mesh, params, it)
+            counted = _repair_elements(mesh, params, it)
+            before = before or counted
             if len(mesh.F) == 0:
                 raise MeshError(path, "nothing left after removing defects")
-        with S.step(mesh, f"topology_{it}"):
-            if topo is None:
-                topo = edge_topology(mesh.F, len(mesh.V))
         with S.step(mesh, f"close_holes_{it}"):
-            closed = S.close_small_holes(mesh, params.max_hole_mm, topo)
-            if closed:
-                topo = None
-                topo = edge_topology(mesh.F, len(mesh.V))
-        conflicts = topo["conflict_faces"]
+            closed = S.close_small_holes(mesh, params.max_hole_mm)
+        conflicts = mesh.topology()["conflict_faces"]
         if len(conflicts):
             with S.step(mesh, f"orient_{it}"):
-                S.orient_coherently(mesh, topo)
-                topo = None
-                topo = edge_topology(mesh.F, len(mesh.V))
-                conflicts = topo["conflict_faces"]
+                S.orient_coherently(mesh)
+                conflicts = mesh.topology()["conflict_faces"]
         # Faces that still cannot be oriented consistently with their neighbours (a locally
         # non-orientable patch) and zero-area slivers from hole filling are cut out; the hole
         # they leave is closed on the next pass.
         bad = np.union1d(conflicts, np.flatnonzero(_face_areas(mesh.V, mesh.F) < S.AREA_EPS_MM2))
+        topo = mesh.topology()
         if len(bad) or topo["non_manifold_edges"] or topo["non_manifold_vertices"]:
             keep = np.ones(len(mesh.F), bool)
             keep[bad] = False
             mesh.keep_faces(keep)
             mesh.drop_unreferenced()
-            topo = None
             repair = True
             continue
         if not closed:
@@ -374,14 +449,16 @@ def clean_scan(path: str, params: CleanParams | None = None):
         repair = False
     del topo, conflicts
     with S.step(mesh, "heads"):
-        head_warning = _several_heads(mesh, path, params.multiple_heads)
+        comps = vertex_components(mesh.F, len(mesh.V))
+        head_warning = _several_heads(mesh, path, params.multiple_heads, comps)
+        if head_warning:
+            comps = None            # faces dropped: the components are counted again
     with S.step(mesh, "outward"):
         if _mostly_inward(mesh.V, mesh.F):
-            mesh.F = mesh.F[:, [0, 2, 1]]
-            if mesh.W is not None:
-                mesh.W = mesh.W[:, [0, 2, 1]]
+            mesh.flip_faces(np.ones(len(mesh.F), bool))
     with S.step(mesh, "count_after"):
-        after = count_defects(mesh.V, mesh.F, params.min_component_fraction, params.max_hole_mm, 1.0)
+        after = _count_after(mesh, params, comps)
+        del comps
     info = {"unit": unit, "to_mm": to_mm, "size_in_file_units": size,
             "raw_to_clean": (np.diag([to_mm, to_mm, to_mm, 1.0])).tolist(),
             "n_vertices_raw": int(n_raw[0]), "n_faces_raw": int(n_raw[1]),
@@ -403,28 +480,84 @@ def _repair_elements(mesh, params: CleanParams, it: int) -> dict | None:
     """Steps 1-5 of the module docstring on the arrays (``steps``), each timed. After the first
     pass (``it`` > 0) the vertices are the merged ones and the faces the repaired ones plus hole
     fillings on their own loop vertices (no new position, no repeated index; slivers and folds
-    were cut by the caller), so only steps 3-5 run again."""
+    were cut by the caller), so only steps 3-5 run again.
+
+    The first pass also counts the scan's defects (the record's ``qa_before``, returned; None on
+    later passes) from its own steps instead of a separate ``count_defects`` (which repeats the
+    vertex sort, the face sort and the edge sort): duplicate vertices are the exact ones
+    ``merge_vertices`` found, degenerate and duplicate faces what ``remove_bad_faces`` removed,
+    unreferenced vertices those of the file's faces, the rest ``topology_counts`` on the edge
+    topology the non-manifold step then starts from (one edge sort for both)."""
     from . import steps as S
 
+    before = None
     if it == 0:
         with S.step(mesh, "merge_vertices"):
+            referenced = np.zeros(len(mesh.V), bool)
+            referenced[mesh.F.ravel()] = True
+            unreferenced = int(len(mesh.V) - np.count_nonzero(referenced))
+            del referenced
             S.merge_vertices(mesh, MERGE_TOL_MM)
         with S.step(mesh, "bad_faces"):
-            S.remove_bad_faces(mesh)
+            bad = S.remove_bad_faces(mesh)
+        with S.step(mesh, "count_before"):
+            before = {"duplicate_vertices": mesh.found["duplicate_vertices"],
+                      # as count_defects judges them, on exact duplicates (``merge_vertices``)
+                      "degenerate_faces": bad["repeated_vertex"] + bad["zero_area"] - mesh.found["tolerance_repeated"]
+                      + mesh.found["tolerance_repeated_zero_area"],
+                      "duplicate_faces": bad["duplicate"], "unreferenced_vertices": unreferenced}
+            before.update(topology_counts(mesh.V, mesh.F, mesh.topology(), params.min_component_fraction,
+                                          params.max_hole_mm))
+            before = {k: before[k] for k in QA_ORDER}
     with S.step(mesh, f"non_manifold_{it}"):
-        _, topo = S.remove_non_manifold(mesh)
+        S.remove_non_manifold(mesh)
         mesh.drop_unreferenced()
     with S.step(mesh, f"components_{it}"):
-        if S.remove_small_components(mesh, params.min_component_fraction):
-            topo = None
+        S.remove_small_components(mesh, params.min_component_fraction)
         mesh.drop_unreferenced()
-    return S.face_topology(topo)    # still the faces' topology when the components step removed none
+    return before
+
+
+def _count_after(mesh, params: CleanParams, components=None) -> dict:
+    """``count_defects`` of the cleaned arrays (mm) without its edge sort: the vertex and face
+    checks run as there (exact duplicate positions by ``_unique_rows``, repeated-index and
+    zero-area faces, duplicate faces by ``duplicate_face_first``); when they find nothing (the
+    clean result), the faces are the ones ``mesh.topology()`` describes and the rest comes from
+    ``topology_counts`` on it (and the components the several-heads check counted); otherwise
+    the full ``count_defects``."""
+    V, F = mesh.V, mesh.F
+    first, _ = _unique_rows(V)
+    dup_v = int(len(V) - len(first))
+    del first
+    deg = int(((F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])).sum()
+              + (_face_areas(V, F) < 1e-10).sum())
+    dup_f = int(len(F) - len(duplicate_face_first(F, len(V))))
+    if dup_v or deg or dup_f:
+        return count_defects(V, F, params.min_component_fraction, params.max_hole_mm, 1.0)
+    used = np.zeros(len(V), bool)
+    used[F.ravel()] = True
+    out = {"duplicate_vertices": 0, "degenerate_faces": 0, "duplicate_faces": 0,
+           "unreferenced_vertices": int(len(V) - np.count_nonzero(used))}
+    out.update(topology_counts(V, F, mesh.topology(), params.min_component_fraction, params.max_hole_mm,
+                               components=components))
+    return {k: out[k] for k in QA_ORDER}
+
+
+def duplicate_face_first(F: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Index of the first face of each distinct vertex set (either orientation), ascending: the
+    sorted corner triple (a, b, c) as one int64 in two steps ((a, b) pair id, then c; n**3
+    overflows int64 at 2 M vertices), two 1-D ``np.unique``."""
+    srt = np.sort(F, axis=1).astype(np.int64)
+    n = max(int(n_vertices), 1)
+    _, pair = np.unique(srt[:, 0] * n + srt[:, 1], return_inverse=True)
+    _, first = np.unique(pair.ravel() * n + srt[:, 2], return_index=True)
+    return np.sort(first)
 
 
 MERGE_TOL_MM = 1e-4   # vertices closer than 0.1 micrometre are one point (float noise of exporters)
 
 
-def _several_heads(mesh, path, policy: str) -> str | None:
+def _several_heads(mesh, path, policy: str, components=None) -> str | None:
     """Apply the several-heads policy (``heads.py``) to the repaired mesh: raise naming the file,
     or keep the largest head and return the warning for the record (None: one head)."""
     from ..core.io import MeshError
@@ -432,7 +565,7 @@ def _several_heads(mesh, path, policy: str) -> str | None:
 
     if policy not in MULTIPLE_HEADS:
         raise ValueError(f"multiple_heads must be one of {', '.join(MULTIPLE_HEADS)}, got {policy!r}")
-    heads = head_components(mesh.V, mesh.F)
+    heads = head_components(mesh.V, mesh.F, components=components)
     if heads.n_heads < 2:
         return None
     what = f"{heads.n_heads} head-sized surfaces in one file ({heads.describe()})"

@@ -23,6 +23,14 @@ ran on; 4.8 GB at 5 M vertices). The steps:
 7. ``orient_coherently``: faces flipped so that every interior edge is run both ways (the
    orientation double cover, ``scipy.sparse.csgraph``), per component the larger class kept.
 
+One edge sort per clean: the faces' edge topology (``repair.edge_topology``: one ``np.unique``
+of the undirected edge keys) is computed once, after step 2, and ``ScanArrays`` keeps it up to
+date through every later change (faces removed, added, flipped; vertices renumbered) by linear
+passes (``np.bincount``, gathers, ``np.searchsorted`` of the few new edges), so steps 3-7, the
+defect counts before and after (``repair._repair_elements``, ``repair._count_after``) and every
+repeat of the repair loop share it (at 5 M vertices a sort of the 30 M half-edges costs ~6 s,
+an update ~1 s).
+
 Hand-written on purpose: pymeshlab's filters do the same per step but need their own copy of
 the mesh (a VCG mesh of 5 M vertices ~1.5 GB, and a conversion each way), and trimesh's
 ``merge_vertices``/``fill_holes`` (triangles and quads only) do not cover the cases.
@@ -45,13 +53,20 @@ AREA_EPS_MM2 = 1e-10
 class ScanArrays:
     """A triangle mesh as arrays, with what cleaning must carry through: ``vc`` vertex colours
     (n, 4) uint8 or None; ``W`` per-wedge texture coordinates (m, 3, 2) or None; ``born`` per face,
-    False for faces the repair made (hole filling), which get texture coordinates afterwards."""
+    False for faces the repair made (hole filling), which get texture coordinates afterwards;
+    ``edges``: the faces' edge arrays (``repair.edge_arrays``) once a step asked for the topology
+    (``topology()``), kept up to date by every face and vertex change below without sorting the
+    edges again (``repair.edges_keep_faces`` and its siblings); ``found``: counts the steps
+    record (the exact duplicate vertices ``merge_vertices`` found)."""
     V: np.ndarray
     F: np.ndarray
     vc: np.ndarray | None = None
     W: np.ndarray | None = None
     born: np.ndarray | None = None
     steps: list = field(default_factory=list)
+    edges: tuple | None = None
+    found: dict = field(default_factory=dict)
+    _topo: dict | None = None
 
     def __post_init__(self):
         self.V = np.ascontiguousarray(self.V, float)
@@ -59,38 +74,78 @@ class ScanArrays:
         if self.born is None:
             self.born = np.ones(len(self.F), bool)
 
+    def topology(self) -> dict:
+        """The edge topology of the faces (``repair.edge_topology``): the edges by one sort the
+        first time, then kept up to date; the counts derived from them when asked for."""
+        from .repair import edge_arrays, topology_from
+
+        if self.edges is None:
+            self.edges = edge_arrays(self.F)
+            self._topo = None
+        if self._topo is None:
+            self._topo = topology_from(self.F, len(self.V), *self.edges)
+        return self._topo
+
+    def _changed(self, update, *args) -> None:
+        self._topo = None
+        if self.edges is not None:
+            self.edges = update(self.edges, *args)
+
     def keep_faces(self, keep: np.ndarray) -> int:
         """Keep the faces where ``keep`` (mask); returns how many were removed."""
+        from .repair import edges_keep_faces
+
         n = int(len(self.F) - np.count_nonzero(keep))
         if n:
             self.F = self.F[keep]
             self.born = self.born[keep]
             if self.W is not None:
                 self.W = self.W[keep]
+            self._changed(edges_keep_faces, keep)
         return n
 
     def add_faces(self, F_new: np.ndarray) -> None:
         """Append faces made by the repair (``born`` False; wedge UVs NaN until textured)."""
-        self.F = np.concatenate([self.F, np.asarray(F_new, self.F.dtype).reshape(-1, 3)])
+        from .repair import edges_add_faces
+
+        F_new = np.asarray(F_new, self.F.dtype).reshape(-1, 3)
+        self.F = np.concatenate([self.F, F_new])
         self.born = np.concatenate([self.born, np.zeros(len(F_new), bool)])
         if self.W is not None:
             self.W = np.concatenate([self.W, np.full((len(F_new), 3, 2), np.nan)])
+        self._changed(edges_add_faces, F_new, len(self.V))
+
+    def flip_faces(self, flip: np.ndarray) -> None:
+        """Reverse the faces where ``flip`` (mask): (a, b, c) -> (a, c, b)."""
+        from .repair import edges_flip_faces
+
+        self.F[flip] = self.F[flip][:, [0, 2, 1]]
+        if self.W is not None:
+            self.W[flip] = self.W[flip][:, [0, 2, 1]]
+        self._changed(edges_flip_faces, flip)
 
     def remap_vertices(self, new_index: np.ndarray, keep: np.ndarray) -> None:
         """Vertex ``i`` becomes ``new_index[i]``; the kept vertices (mask ``keep``, in order) hold
-        the positions and colours."""
+        the positions and colours. Faces may change (merged vertices): the topology is dropped."""
         self.F = new_index.astype(self.F.dtype)[self.F]
         self.V = self.V[keep]
         if self.vc is not None:
             self.vc = self.vc[keep]
+        self.edges = self._topo = None
 
     def drop_unreferenced(self) -> int:
         """Remove vertices no face uses (order kept); returns how many."""
+        from .repair import edges_renumber
+
         used = np.zeros(len(self.V), bool)
         used[self.F.ravel()] = True
         n = int(len(self.V) - np.count_nonzero(used))
         if n:
-            self.remap_vertices(np.cumsum(used) - 1, used)
+            edges = self.edges
+            rank = np.cumsum(used) - 1
+            self.remap_vertices(rank, used)
+            if edges is not None:
+                self.edges = edges_renumber(edges, rank)
         return n
 
 
@@ -118,7 +173,13 @@ def merge_vertices(mesh: ScanArrays, tol: float = 1e-4) -> int:
     """Merge vertices at the same position: exact duplicates by one lexicographic sort
     (``repair._unique_rows``), then groups closer than ``tol`` (mm) by ``cKDTree.query_pairs``
     joined with ``connected_components``. Each group becomes its lowest-index vertex (its
-    colour kept); the other vertices keep their order. Returns the number merged away."""
+    colour kept); the other vertices keep their order. Returns the number merged away.
+
+    ``mesh.found`` records what the QA count of the raw scan (``qa_before``, judged on exact
+    duplicates as ``repair.count_defects`` judges them) needs: ``duplicate_vertices`` (exact),
+    and the faces that only the ``tol`` merge gives a repeated vertex
+    (``tolerance_repeated``, of which ``tolerance_repeated_zero_area`` have zero area at the
+    file's positions)."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -126,6 +187,7 @@ def merge_vertices(mesh: ScanArrays, tol: float = 1e-4) -> int:
     from .repair import _unique_rows
 
     first, inv = _unique_rows(mesh.V)          # group per vertex, first = lowest index per group
+    mesh.found["duplicate_vertices"] = int(len(mesh.V) - len(first))   # exact duplicates (the QA count)
     group = inv
     if tol > 0 and len(first) > 1:
         pairs = cKDTree(mesh.V[first]).query_pairs(tol, output_type="ndarray")
@@ -137,6 +199,17 @@ def merge_vertices(mesh: ScanArrays, tol: float = 1e-4) -> int:
             np.minimum.at(lowest, lab, first)
             first = lowest
             group = lab[inv]
+    mesh.found["tolerance_repeated"] = mesh.found["tolerance_repeated_zero_area"] = 0
+    if group is not inv:
+        from .repair import _face_areas
+
+        F = mesh.F
+        gi, gt = inv[F], group[F]
+        extra = np.flatnonzero(((gt[:, 0] == gt[:, 1]) | (gt[:, 1] == gt[:, 2]) | (gt[:, 0] == gt[:, 2]))
+                               & ~((gi[:, 0] == gi[:, 1]) | (gi[:, 1] == gi[:, 2]) | (gi[:, 0] == gi[:, 2])))
+        del gi, gt
+        mesh.found["tolerance_repeated"] = int(len(extra))
+        mesh.found["tolerance_repeated_zero_area"] = int((_face_areas(mesh.V, F[extra]) < AREA_EPS_MM2).sum())
     del inv
     keep = np.zeros(len(mesh.V), bool)
     keep[first] = True
@@ -150,18 +223,13 @@ def merge_vertices(mesh: ScanArrays, tol: float = 1e-4) -> int:
 def remove_bad_faces(mesh: ScanArrays) -> dict:
     """Remove faces with a repeated vertex, of zero area (``AREA_EPS_MM2``), and duplicates (the
     same vertex set as an earlier face, either orientation: the first kept)."""
-    from .repair import _face_areas
+    from .repair import _face_areas, duplicate_face_first
 
     F = mesh.F
     rep = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
     n_rep = mesh.keep_faces(~rep)
     n_zero = mesh.keep_faces(_face_areas(mesh.V, mesh.F) >= AREA_EPS_MM2)
-    srt = np.sort(mesh.F, axis=1).astype(np.int64)
-    n = len(mesh.V)
-    # (a, b, c) -> one int64 in two steps ((a, b) pair id, then c): n**3 overflows int64 at 2M vertices
-    _, pair = np.unique(srt[:, 0] * n + srt[:, 1], return_inverse=True)
-    _, first = np.unique(pair.ravel() * n + srt[:, 2], return_index=True)
-    del srt, pair
+    first = duplicate_face_first(mesh.F, len(mesh.V))
     keep = np.zeros(len(mesh.F), bool)
     keep[first] = True
     n_dup = mesh.keep_faces(keep)
@@ -170,31 +238,19 @@ def remove_bad_faces(mesh: ScanArrays) -> dict:
 
 def remove_non_manifold(mesh: ScanArrays, passes: int = 5) -> tuple[int, dict | None]:
     """Remove the faces on non-manifold edges (> 2 faces) and at non-manifold vertices
-    (``repair.edge_topology``), repeated while that pinches new vertices (at most ``passes``).
-    Returns the number of faces removed and the edge topology of the faces left (None if the
-    last pass still removed faces)."""
-    from .repair import edge_topology
-
+    (``mesh.topology()``, ``repair.edge_topology``), repeated while that pinches new vertices
+    (at most ``passes``; the topology is updated, not recomputed, after each removal). Returns
+    the number of faces removed and the edge topology of the faces left (None if the last pass
+    still removed faces)."""
     removed = 0
-    topo = None
     for _ in range(passes):
-        topo = edge_topology(mesh.F, len(mesh.V))
+        topo = mesh.topology()
         if not (topo["non_manifold_edges"] or topo["non_manifold_vertices"]):
-            break
+            return removed, topo
         bad = (topo["count"][topo["inv"]] > 2).reshape(-1, 3).any(axis=1) | topo["nm_vertex"][mesh.F].any(axis=1)
-        topo = None
         removed += mesh.keep_faces(~bad)
-    return removed, topo
-
-
-def face_topology(topo: dict | None) -> dict | None:
-    """The parts of an ``edge_topology`` indexed by half-edge and face (``inv``, ``count``,
-    ``conflict_faces`` and the counts), which stay valid when only the vertices are renumbered
-    (``ScanArrays.drop_unreferenced``): the faces and their corner order are the same."""
-    if topo is None:
-        return None
-    return {k: topo[k] for k in ("inv", "count", "conflict_faces", "non_manifold_edges", "non_manifold_vertices",
-                                  "inconsistent_normals")}
+    topo = mesh.topology()
+    return removed, (None if (topo["non_manifold_edges"] or topo["non_manifold_vertices"]) else topo)
 
 
 def remove_small_components(mesh: ScanArrays, min_component_fraction: float) -> int:
@@ -250,14 +306,14 @@ def fill_loop(p: np.ndarray) -> np.ndarray:
     return np.asarray(out, np.int64).reshape(-1, 3)
 
 
-def close_small_holes(mesh: ScanArrays, max_hole_mm: float, topo: dict | None = None) -> int:
+def close_small_holes(mesh: ScanArrays, max_hole_mm: float) -> int:
     """Close the boundary loops whose size (``repair.hole_outline_mm``: perimeter at a 1 mm scale)
     is below ``max_hole_mm``, never the longest loop (the neck opening): each is ordered along its
-    boundary half-edges and triangulated on its own vertices (``fill_loop``). ``topo``:
-    ``edge_topology(F)`` when known. Returns the number of loops closed."""
+    boundary half-edges and triangulated on its own vertices (``fill_loop``); boundary edges from
+    ``mesh.topology()``. Returns the number of loops closed."""
     from .repair import boundary_loop_stats, hole_outline_mm
 
-    bnd, loop, per, _ = boundary_loop_stats(mesh.V, mesh.F, topo)
+    bnd, loop, per, _ = boundary_loop_stats(mesh.V, mesh.F, mesh.topology())
     if len(per) < 2:
         return 0
     small = (hole_outline_mm(mesh.V, bnd, loop, per) < max_hole_mm) & (per < per.max())
@@ -283,7 +339,7 @@ def close_small_holes(mesh: ScanArrays, max_hole_mm: float, topo: dict | None = 
     return closed
 
 
-def orient_coherently(mesh: ScanArrays, topo: dict) -> int:
+def orient_coherently(mesh: ScanArrays) -> int:
     """Flip faces so that neighbouring faces run their shared edge in opposite directions.
 
     On the orientation double cover: node (f, s) is face f kept (s = 0) or flipped (s = 1); an
@@ -291,12 +347,13 @@ def orient_coherently(mesh: ScanArrays, topo: dict) -> int:
     (f, s) with (g, s). ``connected_components`` of that graph: a face whose (f, 0) lies in the
     same class as the component's majority keeps its orientation, the others are flipped. A
     non-orientable component (f, 0) ~ (f, 1) is left as is (its conflict faces are then cut by
-    the caller). ``topo``: ``edge_topology(F)``. Returns the number of faces flipped."""
+    the caller). Interior edges from ``mesh.topology()``. Returns the number of faces flipped."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
     F = mesh.F
     m = len(F)
+    topo = mesh.topology()
     inv, cnt = topo["inv"], topo["count"]
     he = np.flatnonzero(cnt[inv] == 2)                 # half-edges on interior edges
     he = he[np.argsort(inv[he], kind="stable")]
@@ -319,9 +376,7 @@ def orient_coherently(mesh: ScanArrays, topo: dict) -> int:
     tie = orientable & (votes[keep_lab] == votes[flip_lab])
     flip |= tie & (keep_lab != cls)                    # a tie: the class with the lower label stays
     if flip.any():
-        mesh.F[flip] = mesh.F[flip][:, [0, 2, 1]]
-        if mesh.W is not None:
-            mesh.W[flip] = mesh.W[flip][:, [0, 2, 1]]
+        mesh.flip_faces(flip)
     return int(flip.sum())
 
 

@@ -19,7 +19,7 @@ quadric error metrics"), Sp. Forstmann's Fast-Quadric-Mesh-Simplification throug
 and vertex clustering (``cluster_decimate``, used for renders only) pinches a head scan at every cell a
 thin part crosses (756 non-manifold edges and 354 holes at 30 k vertices of a demo head, against
 0 and 3 here). The collapse can fold a few faces onto each other: duplicate faces are dropped
-and the faces on any non-manifold edge or vertex left removed (``repair.manifold_faces``), so the
+and the faces on any non-manifold edge or vertex left removed (``steps.remove_non_manifold``), so the
 working copy is edge- and vertex-manifold like the clean mesh, and the pinholes this leaves are
 closed by the clean stage's own hole rule (same components and holes as the clean mesh). Vertex colours (a texture is
 sampled per vertex first, ``core.colour.vertex_colours``) are taken from the nearest full-resolution
@@ -49,7 +49,7 @@ def working_copy(mesh, max_vertices: int = WORKING_MAX_VERTICES, max_hole_mm: fl
     from scipy.spatial import cKDTree
 
     from ..core.colour import vertex_colours
-    from .repair import manifold_faces
+    from .steps import ScanArrays, remove_non_manifold
 
     V = np.asarray(mesh.vertices, float)
     F = np.asarray(mesh.faces)
@@ -65,13 +65,16 @@ def working_copy(mesh, max_vertices: int = WORKING_MAX_VERTICES, max_hole_mm: fl
     Fd = Fd[np.sort(first)]
     Fd = Fd[(Fd[:, 0] != Fd[:, 1]) & (Fd[:, 1] != Fd[:, 2]) & (Fd[:, 0] != Fd[:, 2])]
     n_pinched = n_closed = 0
+    m = ScanArrays(Vd, Fd)    # one edge sort, kept up to date through the loop (steps.ScanArrays)
     for _ in range(3):   # closing can pinch again: check, until nothing is removed or closed
-        keep = manifold_faces(Fd, len(Vd))
-        n_pinched += int(len(Fd) - keep.sum())
-        Vd, Fd, closed = _close_pinholes(Vd, Fd[keep], max_hole_mm)
+        removed, _ = remove_non_manifold(m, passes=3)
+        n_pinched += removed
+        closed = _close_pinholes(m, max_hole_mm)
         n_closed += closed
-        if keep.all() and not closed:
+        if not removed and not closed:
             break
+    Vd, Fd = m.V, m.F.astype(np.int64)
+    del m
     col = vertex_colours(mesh)
     kw = {}
     if col is not None:
@@ -87,25 +90,24 @@ def working_copy(mesh, max_vertices: int = WORKING_MAX_VERTICES, max_hole_mm: fl
     return out, info
 
 
-def _close_pinholes(V: np.ndarray, F: np.ndarray, max_hole_mm: float):
+def _close_pinholes(m, max_hole_mm: float) -> int:
     """Unreferenced vertices dropped and the small holes the removed folds and pinches left closed
     with the clean stage's own rule (``steps.close_small_holes``: perimeter at a 1 mm scale
     below ``max_hole_mm``, never the longest loop), so the working copy keeps the clean mesh's
-    holes and no others. Returns ``(V, F, holes closed)``."""
+    holes and no others. ``m``: ``steps.ScanArrays`` (changed in place). Returns the number of
+    holes closed."""
     from .repair import boundary_loop_stats
-    from .steps import ScanArrays, close_small_holes
+    from .steps import close_small_holes
 
-    m = ScanArrays(V, F)
     m.drop_unreferenced()
-    bnd, _, per, _ = boundary_loop_stats(m.V, m.F)
+    bnd, _, per, _ = boundary_loop_stats(m.V, m.F, m.topology())
     if len(per) == 0:
-        return m.V, m.F, 0
+        return 0
     # a pinhole spans a few edges: at most PINHOLE_EDGES of the copy's boundary edge length (a
     # hole the clean mesh kept open, >= max_hole_mm at full resolution, is measured shorter on
     # the coarser copy and must stay open)
     h = float(np.median(np.linalg.norm(m.V[bnd[:, 0]] - m.V[bnd[:, 1]], axis=1)))
-    closed = close_small_holes(m, min(max_hole_mm, PINHOLE_EDGES * h))
-    return m.V, m.F, closed
+    return close_small_holes(m, min(max_hole_mm, PINHOLE_EDGES * h))
 
 
 def working_mesh_path(st, folder: Path) -> Path:
