@@ -5,7 +5,8 @@ The suite runs on two pytest-xdist workers (README: ``pytest -q -n 2``; ``--dist
 pyproject). Each test module is one work unit (its module fixtures are built once), except the
 modules that read the shared demo build: those that only read it (browser, export) form the first
 unit, so one worker starts the build at once while the other runs the independent modules; the
-workflow and SLURM tests, which also build, form the last unit. The session fixtures that make
+workflow and the SLURM modules, which also run builds of their own, come last (one unit each, so
+the two workers can run them side by side). The session fixtures that make
 data (``demo_dir``, ``demo_build``) are made once for all workers, under a file lock."""
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import pytest  # noqa: E402
 
 FIRST_UNIT = {"test_browser.py", "test_export.py"}     # read the demo build only
-LAST_UNIT = {"test_workflow.py", "test_slurm.py"}      # read it and run builds of their own
+LAST_UNIT = ("test_workflow.py", "test_slurm.py")      # read it and run builds of their own
 
 
 def pytest_collection_modifyitems(config, items):
@@ -28,12 +29,15 @@ def pytest_collection_modifyitems(config, items):
     builders last (run with ``--no-loadscope-reorder``, which keeps this order)."""
     def unit(item):
         name = item.path.name
-        return "demo_build_readers" if name in FIRST_UNIT else "demo_build_builders" if name in LAST_UNIT else name
+        return "demo_build_readers" if name in FIRST_UNIT else name
+
+    def rank(item):
+        name = item.path.name
+        return 0 if name in FIRST_UNIT else 2 + LAST_UNIT.index(name) if name in LAST_UNIT else 1   # longest last unit first
 
     for item in items:
         item.add_marker(pytest.mark.xdist_group(unit(item)))
-    rank = {"demo_build_readers": 0, "demo_build_builders": 2}
-    items.sort(key=lambda it: rank.get(unit(it), 1))   # stable: file order kept within each rank
+    items.sort(key=rank)   # stable: file order kept within each rank
 
 
 def _shared_root(tmp_path_factory) -> Path:
