@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Benchmark the expression transfer of the head export, three methods in one process: ``new``
 (deformation transfer per shape on the vertices ICT's shape moves, the flip repair ``untangle``,
-the lid / lip contact term and the lid contact correction to <= 0.5 mm), ``deformation`` (the
-previous method: one global solve, no repair, contacts to the source's own opening) and ``naive``
-(ICT's generic deltas added).
+the local injectivity step ``inject``, the lid contact correction and the lip contact, both to
+<= 0.5 mm), ``current`` (the method before this change: the same without the injectivity step and
+the lip contact) and ``naive`` (ICT's generic deltas added).
 
 Heads: the base head itself (the transfer must reproduce ICT's shapes exactly); ICT identities
 drawn from the prior (N(0,1) weights, 100 modes) with DEV_SEED (where the contact settings were
@@ -21,6 +21,12 @@ reported), the largest move outside ICT's support, and the error against ICT's s
 base head. Writes reports/bench/export.json and export.md (+ a figure).
 
     nice python scripts/bench_export.py [--build results] [--n 20] [--pick 3]
+
+``--sliders MODEL.npz BINDING.npz [...]`` instead measures the model GLB's slider error figure
+(``export.model_glb.slider_error``, default mode, +-1 / +-2 std) two ways in one process: the
+previous exact reference (the editor's refined edit, ``exact="refine"``) and the new one (the
+blended head at the slider's coefficients, ``exact="blend"``, one blend per step): seconds and
+the figures side by side; writes reports/bench/export_sliders.json / .md.
 """
 from __future__ import annotations
 
@@ -59,9 +65,9 @@ def region_difference(base, H: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((A - V)[near] ** 2, axis=1))))
 
 
-METHODS = ("new", "deformation", "naive")
-NEW = dict(lid_contact_mm=TOL_MM)                            # support + untangle (defaults) + lid contact
-PREVIOUS = dict(support_mm=-1.0, untangle_iterations=0)      # the global solve, no repair (before)
+METHODS = ("new", "current", "naive")
+NEW = dict(lid_contact_mm=TOL_MM, lip_contact_mm=TOL_MM)     # support + untangle + inject (defaults) + contacts
+PREVIOUS = dict(lid_contact_mm=TOL_MM, inject_rings=0)       # current: support + untangle + lid contact
 
 
 def line_distance(X: np.ndarray, up: np.ndarray, lo: np.ndarray, core: float = 0.1) -> float:
@@ -84,7 +90,7 @@ def evaluate(base, H: np.ndarray, name: str) -> dict:
     S = V[None] + base.expression
     out = {"head": name}
     deltas = {}
-    for method, kw in (("new", NEW), ("deformation", PREVIOUS)):
+    for method, kw in (("new", NEW), ("current", PREVIOUS)):
         t0 = time.perf_counter()
         dt = DeformationTransfer(**kw).fit(V, H, F, S)
         deltas[method] = dt.transfer_shapes(S, names)
@@ -97,6 +103,17 @@ def evaluate(base, H: np.ndarray, name: str) -> dict:
         for i in range(len(names)):
             Q = deformation_gradients(V, V + combined(base.expression, names, i), F, dt.source_inv_)
             inv.append(inverted_triangles(H, H + combined(D, names, i), F, Q))
+        if method == "current" and sum(inv):   # what the triangles left inverted by the current method are
+            from pipeline.export.transfer import face_normals, frames
+
+            area = 0.5 * np.linalg.norm(face_normals(H, F), axis=1)
+            cond = np.linalg.cond(frames(H, F))
+            bad = np.concatenate([dt.flipped(H + combined(D, names, i), deformation_gradients(
+                V, V + combined(base.expression, names, i), F, dt.source_inv_)) for i in np.nonzero(inv)[0]])
+            out["current_inverted_triangles"] = {
+                "area_mm2_median": round(float(np.median(area[bad])), 4), "area_mm2_all_median": round(float(np.median(area)), 3),
+                "frame_condition_median": round(float(np.median(cond[bad])), 2),
+                "frame_condition_all_median": round(float(np.median(cond)), 2)}
         r = {"inverted_total": int(sum(inv)), "inverted_max": int(max(inv)),
              "inverted_shapes": {names[i]: int(inv[i]) for i in np.nonzero(inv)[0]}}
         for n, h in CLOSURE.items():
@@ -112,7 +129,7 @@ def evaluate(base, H: np.ndarray, name: str) -> dict:
         if name == "base":
             err = np.abs(D - base.expression).max(axis=(1, 2))
             r["max_error_vs_ict_mm"] = float(err.max())
-            blinks = [names.index(n) for n in ("eyeBlink_L", "eyeBlink_R")]
+            blinks = [names.index(n) for n in ("eyeBlink_L", "eyeBlink_R", "mouthClose")]
             r["max_error_vs_ict_other_shapes_mm"] = float(np.delete(err, blinks).max())
         out[method] = r
     out["source_gaps_mm"] = {k: round(float(v), 3) for k, v in src_gaps.items()}
@@ -168,7 +185,7 @@ def figure(rows, path: Path) -> None:
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
     x = np.arange(len(rows))
-    for k, (m, c) in enumerate((("new", "tab:green"), ("deformation", "tab:blue"), ("naive", "tab:orange"))):
+    for k, (m, c) in enumerate((("new", "tab:green"), ("current", "tab:blue"), ("naive", "tab:orange"))):
         ax[0].bar(x + 0.27 * k, [r[m]["inverted_total"] for r in rows], 0.27, label=m, color=c)
         ax[1].bar(x + 0.27 * k, [max(r[m][f"{g}_gap_mm"] for g in ("eyeBlink_L", "eyeBlink_R")) for r in rows], 0.27,
                   label=m, color=c)
@@ -222,6 +239,59 @@ def render_glb(glb: Path, png: Path) -> None:
     imageio.imwrite(png, np.concatenate(tiles, axis=1))
 
 
+def bench_sliders(pairs: list[str], out: Path) -> int:
+    """The slider-error figure, refine (previous) vs blend (new), per group model (module docstring)."""
+    from pipeline.core.io import write_json, write_text
+    from pipeline.export.model_glb import slider_error
+    from pipeline.measure.api import bound_editor, edit_directions
+    from pipeline.model.model import load_model
+
+    rows, groups = [], []
+    for model_path, binding in zip(pairs[::2], pairs[1::2]):
+        model = load_model(model_path)
+        group = Path(model_path).parent.name
+        d = edit_directions(model, binding, mode="local")
+        ed, ms, _ = bound_editor(model, binding, mode="local")
+        secs = {}
+        res = {}
+        for exact in ("refine", "blend"):
+            t0 = time.process_time()
+            res[exact] = [slider_error(ed, ms, n, d["directions"][i].astype(float), d["mean_head"],
+                                       float(d["value_at_mean"][i]), float(d["std"][i]), exact, d["coefficients"][i])
+                          for i, n in enumerate(d["names"])]
+            secs[exact] = time.process_time() - t0
+            print(f"{group}: {exact} {secs[exact]:.1f} s CPU for {len(d['names'])} sliders", flush=True)
+        for i, n in enumerate(d["names"]):
+            r, b = res["refine"][i], res["blend"][i]
+            rows.append({"group": group, "slider": n, "unit": d["units"][i], "std": round(float(d["std"][i]), 4),
+                         **{f"{k}_{e}_{m}": x[k][m] for e, x in (("refine", r), ("blend", b)) for k in ("pm1", "pm2")
+                            for m in ("exact_max_mm", "exact_rms_mm", "exact_measure_error")},
+                         "linear_measure_error_pm2": b["pm2"]["measure_error"]})
+        groups.append({"group": group, "sliders": len(d["names"]), "refine_s": round(secs["refine"], 2),
+                       "blend_s": round(secs["blend"], 2), "ratio": round(secs["refine"] / max(secs["blend"], 1e-9), 2)})
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "export_sliders.json", {"groups": groups, "rows": rows})
+    md = ["# Model GLB slider error: exact reference refine (previous) vs blend (new)", "",
+          "Per selected measurement slider (default mode local), the linear slider mean + t d at t = +-1 / +-2 std "
+          "against the exact head: previous = the editor's refined edit to value + t (Broyden on the blended head, "
+          "~4.5 blends per step); new = the blended head at the slider's own coefficients t * dw (one blend per step). "
+          "CPU seconds of the figure for all sliders of a group, one process:", "",
+          "| group | sliders | refine s | blend s | ratio |", "|---|---|---|---|---|"] + [
+          f"| {g['group']} | {g['sliders']} | {g['refine_s']} | {g['blend_s']} | {g['ratio']} |" for g in groups] + [
+          "", "Per slider at +-2 std (worse sign): max vertex distance (mm) and the exact head's measurement error "
+          "(unit of the measurement), refine vs blend; the linear head's own measurement error:", "",
+          "| group | slider | unit | std | max mm refine | max mm blend | rms mm refine | rms mm blend | "
+          "exact meas. err refine | exact meas. err blend | linear meas. err |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"] + [
+          f"| {r['group']} | {r['slider']} | {r['unit']} | {r['std']} | {r['pm2_refine_exact_max_mm']} | "
+          f"{r['pm2_blend_exact_max_mm']} | {r['pm2_refine_exact_rms_mm']} | {r['pm2_blend_exact_rms_mm']} | "
+          f"{r['pm2_refine_exact_measure_error']} | {r['pm2_blend_exact_measure_error']} | "
+          f"{r['linear_measure_error_pm2']} |" for r in rows]
+    write_text(out / "export_sliders.md", "\n".join(md) + "\n")
+    print("\n".join(md))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--build", default=str(ROOT / "results"), help="a demo build's output folder (stabilize/*)")
@@ -229,7 +299,12 @@ def main(argv=None) -> int:
     ap.add_argument("--pick", type=int, default=3, help="heads kept per source: those whose eyes/lips differ most")
     ap.add_argument("--out", default=str(ROOT / "reports" / "bench"))
     ap.add_argument("--render", default=None, help="only render this head GLB's expressions to OUT/export_heads.png")
+    ap.add_argument("--sliders", nargs="+", default=None, metavar="MODEL BINDING",
+                    help="only the slider-error bench: pairs of model.npz and binding.npz")
     args = ap.parse_args(argv)
+    if args.sliders:
+        with one_blas_thread():
+            return bench_sliders(args.sliders, Path(args.out))
     if args.render:
         render_glb(Path(args.render), Path(args.out) / "export_heads.png")
         return 0
@@ -240,7 +315,7 @@ def main(argv=None) -> int:
         r.update(set="base", region_mm=0.0)
         rows.append(r)
         print(f"base: new max error {r['new']['max_error_vs_ict_mm']:.2e} mm (other than the blinks "
-              f"{r['new']['max_error_vs_ict_other_shapes_mm']:.2e}), DT {r['deformation']['max_error_vs_ict_mm']:.2e}",
+              f"{r['new']['max_error_vs_ict_other_shapes_mm']:.2e}), current {r['current']['max_error_vs_ict_mm']:.2e}",
               flush=True)
         sources = [("dev", prior_heads(base, args.n, DEV_SEED, args.pick)),
                    ("report", prior_heads(base, args.n, REPORT_SEED, args.pick))]
@@ -251,8 +326,8 @@ def main(argv=None) -> int:
                 r = evaluate(base, H, nm)
                 r.update(set=set_name, region_mm=round(diff, 3))
                 rows.append(r)
-                print(f"{set_name} {nm}: diff {diff:.2f} mm; inverted new {r['new']['inverted_total']} DT "
-                      f"{r['deformation']['inverted_total']} naive {r['naive']['inverted_total']}; gaps " + "; ".join(
+                print(f"{set_name} {nm}: diff {diff:.2f} mm; inverted new {r['new']['inverted_total']} current "
+                      f"{r['current']['inverted_total']} naive {r['naive']['inverted_total']}; gaps " + "; ".join(
                           f"{m} {r[m]['eyeBlink_L_gap_mm']:.2f}/{r[m]['eyeBlink_R_gap_mm']:.2f}/"
                           f"{r[m]['jawOpen+mouthClose_gap_mm']:.2f}" for m in METHODS), flush=True)
     out = Path(args.out)
@@ -277,11 +352,26 @@ def main(argv=None) -> int:
     figure(rows, out / "export.png")
     b = rows[0]
     sm = summary
-    md = ["# Expression transfer: new (per-shape support + flip repair + lid contact) vs deformation transfer "
-          "(the previous global solve) vs naive (ICT's deltas added)", "",
+    diag = [r["current_inverted_triangles"] for r in rows if "current_inverted_triangles" in r]
+    why = ("" if not diag else
+           f"Why the current method leaves triangles inverted: they are the smallest triangles of the mesh, not "
+           f"degenerate ones (median area {np.median([d['area_mm2_median'] for d in diag]):.3f} mm^2 against "
+           f"{np.median([d['area_mm2_all_median'] for d in diag]):.2f} mm^2 for all triangles; frame condition number "
+           f"{np.median([d['frame_condition_median'] for d in diag]):.1f} against "
+           f"{np.median([d['frame_condition_all_median'] for d in diag]):.1f}), inside the lips and at the jaw's "
+           f"mouth corners; on every shape where some were left the flip repair `untangle` ran into its pass cap "
+           f"(12 passes, row weights capped at x100): weighting a tiny triangle's gradient rows cannot turn it back "
+           f"when its much larger neighbours' gradients place its corners. The new transfer adds "
+           f"`DeformationTransfer.inject` after it: every cluster still inverted is projected to the nearest shape "
+           f"(least squares on its vertices and one ring) in which each triangle touching the patch keeps at least "
+           f"1 % of its neutral |n| along the normal the source's gradient gives it (SLSQP); the projection only "
+           f"changes constrained triangles, so it never adds an inversion.")
+    md = ["# Expression transfer: new (per-shape support + flip repair + injectivity step + lid and lip contact) vs "
+          "current (the same without the injectivity step and the lip contact) vs naive (ICT's deltas added)", "",
+          why, "",
           f"On the base head: new max error vs ICT {b['new']['max_error_vs_ict_mm']:.1e} mm, of which the shapes other "
-          f"than the two blinks {b['new']['max_error_vs_ict_other_shapes_mm']:.1e} mm (the lid contact closes the blinks "
-          f"further than ICT's own); previous DT {b['deformation']['max_error_vs_ict_mm']:.1e} mm, naive "
+          f"than the two blinks and mouthClose {b['new']['max_error_vs_ict_other_shapes_mm']:.1e} mm (the lid and lip "
+          f"contacts close them further than ICT's own); current {b['current']['max_error_vs_ict_mm']:.1e} mm, naive "
           f"{b['naive']['max_error_vs_ict_mm']:.1e} mm.", "",
           f"Closure, measured as the issue asks (visible opening along the lid / lip line <= {TOL_MM} mm, frontal "
           f"projection, `transfer.hole_gap`): ICT's own shapes on the base head do NOT meet it: eyeBlink_L "
@@ -290,8 +380,11 @@ def main(argv=None) -> int:
           f"its closed mouth returns there). The hole border lines themselves stay "
           f"{b['naive']['eyeBlink_L_border_distance_mm']:.1f} mm apart in 3D in ICT's blink (the upper lid folds over in "
           f"front), so a 3D line distance is not a usable measure. The new transfer adds the lid contact correction "
-          f"(blinks pulled to <= {TOL_MM} mm by scaling the lid travel); the lips keep ICT's seal (criterion: source + "
-          f"{TOL_MM} mm).", "",
+          f"(blinks pulled to <= {TOL_MM} mm by scaling the lid travel) and the lip contact for jawOpen + mouthClose (the "
+          f"contact rows between the upper and lower lip line ask for zero height offset, keeping the source's "
+          f"sideways and depth offsets, weight from the ladder 1 / 10 / 100 of a gradient row until <= {TOL_MM} mm; "
+          f"`lip_contact_mm`), so on the base head mouthClose differs from ICT's too: ICT's inner lip lines are 7.5 mm "
+          f"apart in its closed mouth, meeting moves them by up to 4.7 mm (the base head's max error).", "",
           f"Summary over {sm['new']['n_heads']} heads (inverted triangles over 53 shapes; heads whose blinks close to "
           f"<= {TOL_MM} mm; heads within source + {TOL_MM} mm on all three):", "",
           "| method | inverted | heads with inversions | blinks <= 0.5 mm | all <= 0.5 mm | all <= source + 0.5 mm |",

@@ -77,6 +77,42 @@ def test_flip_repair_leaves_no_inverted_triangle_and_the_shape_stays_local(base_
     assert held.sum() > 100 and np.abs(X - prior_head)[held].max() == 0.0
 
 
+def test_injectivity_step_alone_turns_every_triangle_back_and_stays_near_the_flips(base_shapes, prior_head):
+    """Without the flip repair's passes, jawOpen onto a prior head leaves inverted triangles;
+    ``inject`` (the constrained projection on their one-ring patches) leaves none and moves
+    nothing farther than its largest patch (inject_max_rings) from them."""
+    b, V, S = base_shapes
+    i = SHAPES.index("jawOpen")
+    dt = DeformationTransfer(untangle_iterations=0, inject_rings=0).fit(V, prior_head, b.faces, S)
+    X = dt.transfer(S[i])
+    Q = deformation_gradients(V, S[i], b.faces, dt.source_inv_)
+    bad = dt.flipped(X, Q)
+    assert len(bad) >= 2
+    dt.inject_rings = 1
+    Y, fixed, rings = dt.inject(X, Q)
+    assert inverted_triangles(prior_head, Y, b.faces, Q) == 0 and fixed == len(bad) and 1 <= rings <= 4
+    near = np.zeros(len(V), bool)
+    near[b.faces[bad].ravel()] = True
+    for _ in range(rings):
+        near |= (dt.adjacency_ @ near.astype(float)) > 0
+    moved = np.linalg.norm(Y - X, axis=1)
+    assert moved[~near].max() == 0.0 and 0.0 < moved.max() < 2.0
+
+
+def test_lip_contact_closes_the_mouth_where_icts_own_does_not(base_shapes):
+    """ICT's jawOpen + mouthClose leaves 1.9 mm between the lips (its neutral lips are open); with
+    the lip contact the transferred closed mouth leaves <= 0.5 mm and no triangle turns over."""
+    b, V, S = base_shapes
+    jaw, close = S[SHAPES.index("jawOpen")], S[SHAPES.index("mouthClose")]
+    combo = jaw + close - V
+    dt = DeformationTransfer(lip_contact_mm=0.5).fit(V, V, b.faces, S)
+    assert dt.gaps(combo)[0] > 1.5
+    X = dt.transfer(combo, reference=jaw)
+    assert dt.gaps(X)[0] <= 0.5 and 0 in dt.last_["holes"] and dt.last_["weight"] > 0
+    Q = deformation_gradients(V, combo, b.faces, dt.source_inv_)
+    assert inverted_triangles(V, X, b.faces, Q) == 0
+
+
 def test_lid_contact_closes_the_blink_where_icts_own_does_not(base_shapes):
     """ICT's eyeBlink_L leaves 0.85 mm of visible opening; with the lid contact correction the
     transferred blink leaves <= 0.5 mm (the lid travel is lengthened)."""
@@ -163,3 +199,5 @@ def test_every_glb_of_the_demo_build_validates(demo_build):
         assert rec["metrics"]["validator"]["numWarnings"] == 0 and rec["metrics"]["slider_error"]
         err = next(iter(rec["metrics"]["slider_error"].values()))
         assert {"pm1", "pm2", "steps"} <= set(err) and err["pm1"]["measure_error"] <= err["pm2"]["measure_error"] + 1e-3
+        local = [e for k, e in rec["metrics"]["slider_error"].items() if k.endswith("@local")]
+        assert local and all(e["exact"] == "blend" and e["pm2"]["exact_max_mm"] >= 0 for e in local)

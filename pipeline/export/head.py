@@ -21,6 +21,7 @@ MATERIALS = {  # linear base colours of the untextured parts
     "eye_sockets": (0.7, 0.42, 0.42, 1.0),
 }
 LID_CONTACT_MM = 0.5  # blinks leave at most this visible opening (issue 13; ICT's own leave 0.85 / 0.90 mm)
+LIP_CONTACT_MM = 0.5  # jawOpen + mouthClose leaves at most this between the lips (ICT's own 1.90 mm)
 DELTA_TOL_MM = 0.01   # expression rows moving less are written as zero (a fifth of a 4K pixel; gltf.py)
 INTERIOR_MESHES = {"eyeballs": ("eyeball_L", "eyeball_R"), "teeth": ("teeth",), "gums_tongue": ("gums_tongue",),
                    "mouth_socket": ("mouth_socket",), "eye_sockets": ("eye_socket_L", "eye_socket_R")}
@@ -60,7 +61,7 @@ def transfer_expressions(base, head_vertices: np.ndarray, method: str = "deforma
     V = base.vertices.astype(float)
     names = list(base.expression_names)
     S = V[None] + base.expression
-    dt = DeformationTransfer(lid_contact_mm=LID_CONTACT_MM).fit(V, head_vertices, base.faces, S)
+    dt = DeformationTransfer(lid_contact_mm=LID_CONTACT_MM, lip_contact_mm=LIP_CONTACT_MM).fit(V, head_vertices, base.faces, S)
     if method == "naive":
         return naive_transfer(V, head_vertices, S), names, dt
     return dt.transfer_shapes(S, names), names, dt

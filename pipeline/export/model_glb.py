@@ -16,8 +16,12 @@ edit_directions``: the editor's least-squares edit linearised at the mean, for +
 the measurement): weight t moves the head by t * direction and changes the measurement by about
 t. It is the **linear approximation of the blended edit**; its error is measured at +-1 and +-2
 standard deviations of the measurement (over the group's training heads): in the measurement
-(the linear head's measured change minus t, every mode) and against the exact edit (the editor's
-``refine`` method on the blended head: max / RMS vertex distance, default mode). Names
+(the linear head's measured change minus t, every mode) and against the exact head (default
+mode, ``exact="blend"``): the model's Laplacian blend (eq. 4.5) at the slider's own coefficient
+change ``t * coefficients`` (one blend per step; max / RMS vertex distance to the linear head and
+that head's measurement error). ``exact="refine"`` measures against the editor's refined edit
+instead (Broyden on the blended head until the measurement is met: ~4.5 blends per step, 4.5x the
+cost; ``scripts/bench_export.py --sliders`` measures both side by side). Names
 ``<measurement>@<mode>``; unit, mean, std, range and errors in ``mesh.extras.targets``; the
 measurement definitions (glTF vertex indices) in ``mesh.extras.measurements`` and
 ``model.measurements.json`` beside the GLB, for live measuring in the browser editor.
@@ -64,37 +68,49 @@ def morph_targets(model, max_per_part: int | None = None) -> tuple[np.ndarray, l
 
 
 def slider_error(editor, ms, name: str, direction: np.ndarray, mean_head: np.ndarray, value: float, std: float,
-                 exact: bool) -> dict:
+                 exact: str | bool = "blend", coefficients: np.ndarray | None = None) -> dict:
     """Error of the linear slider of ``name`` at ERROR_STEPS standard deviations: measurement
-    error (unit of the measurement) of mean + t d, and with ``exact`` the vertex distance (mm) to
-    the editor's exact blended edit to the same value."""
+    error (unit of the measurement) of the linear head mean + t d, and (``exact``) the vertex
+    distance (mm) from it to the exact head of the same step and that head's measurement error:
+    ``"blend"`` the blended head at the coefficients t * ``coefficients`` (one blend, the head the
+    linear target approximates), ``"refine"`` the editor's refined edit to the value + t (a few
+    blends), False: none."""
     j = ms.index(name)
     out = {}
     K = editor.space.n_coefficients
+    if exact is True:
+        exact = "blend"
+    if exact == "blend" and coefficients is None:
+        raise ValueError(f"slider {name}: exact='blend' needs the slider's coefficients")
     for s in ERROR_STEPS:
         t = s * std
         lin = mean_head + t * direction
         e = {"change": round(float(t), 4), "measure_error": round(float(ms.evaluate(lin)[j] - (value + t)), 4)}
-        if exact:
+        if exact == "refine":
             method = editor.method
             editor.method = "refine"
             try:
-                res = editor.edit(np.zeros(K), {name: value + t}, start_vertices=mean_head)
+                V = editor.edit(np.zeros(K), {name: value + t}, start_vertices=mean_head).vertices
             finally:
                 editor.method = method
-            dist = np.linalg.norm(res.vertices - lin, axis=1)
+        elif exact == "blend":
+            V = editor.space.generate(t * np.asarray(coefficients, float))
+        elif exact:
+            raise ValueError(f"slider {name}: exact={exact!r}, expected 'blend', 'refine' or False")
+        if exact:
+            dist = np.linalg.norm(V - lin, axis=1)
             e.update(exact_max_mm=round(float(dist.max()), 4), exact_rms_mm=round(float(np.sqrt(np.mean(dist ** 2))), 4),
-                     exact_measure_error=round(float(res.after[j] - (value + t)), 4))
+                     exact_measure_error=round(float(ms.evaluate(V)[j] - (value + t)), 4))
         out[f"{s:+g}std"] = e
     # README contract: pm1 / pm2 = the worse of the two signs at 1 / 2 std
     summary = {}
     for k in (1, 2):
         pair = [out[f"{-k:+g}std"], out[f"{k:+g}std"]]
         summary[f"pm{k}"] = {key: max(abs(p[key]) for p in pair) for key in pair[0] if key != "change"}
-    return dict(summary, steps=out)
+    return dict(summary, steps=out, exact=exact or "none")
 
 
-def measurement_targets(model, binding: str | Path, exact_error: bool = True):
+def measurement_targets(model, binding: str | Path, exact_error: str | bool = "blend"):
     """(names, deltas (T, N, 3) mm, extras, modes, definitions of every measurement, errors) of the
     measurement sliders (module docstring); mode variants the binding cannot serve are skipped."""
     from ..measure.api import bound_editor, edit_directions
@@ -114,7 +130,7 @@ def measurement_targets(model, binding: str | Path, exact_error: bool = True):
         for i, n in enumerate(d["names"]):
             std = float(d["std"][i])
             err = slider_error(ed, ms, n, d["directions"][i].astype(float), d["mean_head"], float(d["value_at_mean"][i]),
-                               std, exact_error and mname == "local")
+                               std, exact_error if mname == "local" else False, d["coefficients"][i])
             errors[f"{n}@{mname}"] = err
             names.append(f"{n}@{mname}")
             deltas.append(d["directions"][i])
@@ -164,7 +180,7 @@ def resolve_binding(binding) -> tuple[Path | None, str]:
 
 def export_gltf(model, path: str | Path, uv: np.ndarray | None = None, faces_uv: np.ndarray | None = None,
                 max_per_part: int | None = None, binding: str | Path | None = None,
-                metrics: dict | None = None, exact_error: bool = True) -> Path:
+                metrics: dict | None = None, exact_error: str | bool = "blend") -> Path:
     """Write ``path`` (.glb): the blended mean head with one morph target per eigenvector and, with
     ``binding`` (binding.npz), the measurement sliders (+ ``model.measurements.json`` beside it).
     ``metrics`` (dict) receives the counts and the sliders' errors."""

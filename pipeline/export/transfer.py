@@ -20,7 +20,15 @@ Inverted triangles (``untangle``, an addition): the least-squares compromise bet
 gradients turns some tiny triangles over (sliver triangles of 0.05 mm^2 median, inside the lips
 at 3-8 rings from the mouth opening and on the lid margins, 46-157 per head over 53 shapes); each
 flipped neighbourhood is solved again with the flipped triangles' gradient rows weighted up
-(x3 per pass up to x100, three rings, Dirichlet at the neighbourhood's border) until none is inverted.
+(x3 per pass up to x100, three rings, Dirichlet at the neighbourhood's border). That leaves some
+(9-60 per head over 53 shapes, on every such shape at its 12-pass cap): the triangles it cannot
+turn back are the smallest of the mesh (0.04-0.07 mm^2 against 4.5 mm^2 median), not degenerate
+(frame condition 3-11 against 2.8), and raising their rows' weight cannot move corners their much
+larger neighbours place. ``inject`` (the local injectivity step) then projects each remaining
+cluster, on its one-ring patch, to the nearest shape in which every triangle of the patch keeps
+a positive area along the normal the source's gradient gives it (SLSQP, scipy): 0 inverted
+triangles by construction on every shape the projection converges on (a patch that does not is
+retried one ring larger, up to four).
 
 Contacts (an addition to S&P, the role of their marker constraints): DT carries each triangle's
 deformation, not where two surfaces meet, so on a head whose eyes open wider than ICT's the
@@ -29,7 +37,11 @@ mouth: its visible opening seen from the front, ``hole_gap``, drops to <= ``clos
 neutral's, or from jawOpen's for the corrective mouthClose),
 every vertex of the upper line gets the soft term ``w ||(x_v - x_p) - (s_v - s_p)||^2`` with p
 the point of the lower line at the same x (and vice versa): the target's lids / lips keep the
-source's offset from each other, so they meet where ICT's meet. This changes the matrix, so such
+source's offset from each other, so they meet where ICT's meet. The lip contact (``lip_contact_mm``, an addition: ICT's
+own closed mouth leaves 1.90 mm visible on the base head, its neutral lips being 1 mm apart)
+asks the lip lines to meet in height (``lip_offsets``: height offset 0, the source's sideways and
+depth offsets kept), the weight chosen from ``contact_weights`` as for the lids, until at most
+``lip_contact_mm`` stays visible. This changes the matrix, so such
 expressions (blinks, the closed mouth) get their own factorisation. The weight is chosen per
 target and shape (``transfer``); when no weight closes the hole to within ``close_tol_mm`` of the
 source's opening, the lid / lip travel is scaled around that hole (``_scale_travel``): a taller eye
@@ -186,7 +198,10 @@ class DeformationTransfer:
     source_shapes)`` builds the system; ``transfer(source_deformed)`` returns the
     deformed target (per shape: ``support``, ``_solve``, contacts, ``untangle``). ``support_mm``,
     ``support_rings``: a shape's unknowns; ``untangle_iterations``, ``untangle_rings``,
-    ``untangle_boost``: the flip repair (0 iterations: off). ``lid_contact_mm``: the lid contact
+    ``untangle_boost``: the flip repair (0 iterations: off). ``inject_rings``, ``inject_max_rings``,
+    ``inject_eps``: the local injectivity step after it (``inject``; 0 rings: off).
+    ``lip_contact_mm``: the lip contact of the closed mouth (None: off;
+    module docstring). ``lid_contact_mm``: the lid contact
     correction (None: off): a blink whose lids the source closes must leave at most this visible
     opening (mm), reached by ``_scale_travel`` (ICT's own blinks leave 0.85 / 0.90 mm on the base
     head, so with it on the base head's blinks close further than ICT's). Fitted: ``A_`` (S&P's A),
@@ -198,7 +213,12 @@ class DeformationTransfer:
                  travel_scales=(1.0, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6), fade_rings: int = 6,
                  support_mm: float = 1e-6, support_rings: int = 2, untangle_iterations: int = 12,
                  untangle_rings: int = 3, untangle_boost: float = 3.0, untangle_max_weight: float = 1e2,
-                 lid_contact_mm: float | None = None):
+                 lid_contact_mm: float | None = None, inject_rings: int = 1, inject_max_rings: int = 4,
+                 inject_eps: float = 0.01, lip_contact_mm: float | None = None):
+        self.lip_contact_mm = lip_contact_mm
+        self.inject_rings = inject_rings
+        self.inject_max_rings = inject_max_rings
+        self.inject_eps = inject_eps
         self.lid_contact_mm = lid_contact_mm
         self.untangle_max_weight = untangle_max_weight
         self.support_mm = support_mm
@@ -276,6 +296,8 @@ class DeformationTransfer:
                 holes.append(h)
         if not ids:
             return None, holes, g1
+        self.contact_hole_ = np.concatenate([np.full(len(i), h) for i, h in zip(ids, holes)])
+        self.contact_upper_ = np.concatenate([np.arange(len(i)) < len(self.lines_[h][0]) for i, h in zip(ids, holes)])
         ids, coef = np.concatenate(ids), np.concatenate(coef)
         k = len(ids)
         C = sp.csr_matrix((coef.ravel(), (np.repeat(np.arange(k), 3), ids.ravel())),
@@ -362,6 +384,97 @@ class DeformationTransfer:
                 break
         return X, k, n_bad0
 
+    def inject(self, X: np.ndarray, Q: np.ndarray):
+        """(shape, triangles repaired, rings used) of the local injectivity step after ``untangle``:
+        every cluster of triangles still inverted (``flipped``) is projected to the nearest
+        inversion-free shape on its one-ring patch,
+
+            min_x sum_{v in P} ||x_v - X_v||^2   s.t.  n_f(x) . u_f >= eps_f  for every face f touching P,
+
+        P the vertices of the cluster's triangles and ``inject_rings`` rings around them, n_f the
+        triangle's (unnormalised) normal, u_f the unit normal the source's gradient takes the
+        target's neutral normal to (Q^-T n, the test of ``inverted_triangles``) and eps_f =
+        ``inject_eps`` times the neutral triangle's |n_f| (a triangle may shrink to 1 % of its
+        area, not through zero). The constraints are quadratic in x with gradients
+        dn.u/dx2 = (x3 - x1) x u, dn.u/dx3 = u x (x2 - x1), dn.u/dx1 = -(both); SLSQP (scipy) from
+        the current shape. A cluster whose projection does not converge is retried on a patch
+        one ring larger (up to ``inject_max_rings``). Only the patch's faces change and all of them
+        are constrained, so no triangle elsewhere can turn over: the step never adds inversions.
+        Written by hand (a small constrained projection; scipy's SLSQP solves it)."""
+        from scipy.optimize import minimize
+        from scipy.sparse.csgraph import connected_components
+
+        F = self.faces_
+        bad = self.flipped(X, Q)
+        if not len(bad):
+            return X, 0, 0
+        u = np.linalg.solve(np.transpose(Q, (0, 2, 1)), self.target_normals_[..., None])[..., 0]
+        u /= np.linalg.norm(u, axis=1, keepdims=True) + 1e-30
+        eps = self.inject_eps * np.linalg.norm(self.target_normals_, axis=1)
+        X = np.array(X, float)
+        n_bad, used = len(bad), 0
+        seed = np.zeros(len(X), bool)
+        seed[F[bad].ravel()] = True
+        # clusters: triangles whose patches touch are solved together
+        patch = seed.copy()
+        for _ in range(self.inject_rings):
+            patch |= (self.adjacency_ @ patch.astype(float)) > 0
+        ids = np.where(patch)[0]
+        _, lab = connected_components(self.adjacency_[ids][:, ids], directed=False)
+        for c in range(lab.max() + 1):
+            core = ids[lab == c][seed[ids[lab == c]]]
+            for rings in range(self.inject_rings, self.inject_max_rings + 1):
+                P = np.zeros(len(X), bool)
+                P[core] = True
+                for _ in range(rings):
+                    P |= (self.adjacency_ @ P.astype(float)) > 0
+                ok, Y = self._project(X, np.where(P)[0], u, eps, minimize)
+                if ok:
+                    X, used = Y, max(used, rings)
+                    break
+        left = len(self.flipped(X, Q))
+        if left:
+            log.warning("injectivity step: %d of %d inverted triangles left", left, n_bad)
+        return X, n_bad - left, used
+
+    def _project(self, X: np.ndarray, verts: np.ndarray, u: np.ndarray, eps: np.ndarray, minimize):
+        """(feasible, shape): the SLSQP projection of ``inject`` with the vertices ``verts`` free."""
+        F = self.faces_
+        free = np.zeros(len(X), bool)
+        free[verts] = True
+        fs = np.where(free[F].any(axis=1))[0]
+        loc = -np.ones(len(X), np.int64)
+        loc[verts] = np.arange(len(verts))
+        Fl, U, E = F[fs], u[fs], eps[fs]
+        x0 = X[verts].ravel()
+        scale = float(np.mean(np.abs(E))) + 1e-12       # constraints in units of a typical |n|
+
+        def corners(z):
+            Y = X.copy()
+            Y[verts] = z.reshape(-1, 3)
+            return Y[Fl[:, 0]], Y[Fl[:, 1]], Y[Fl[:, 2]]
+
+        def cons(z):
+            a, b, c = corners(z)
+            return (np.einsum("ij,ij->i", np.cross(b - a, c - a), U) - E) / scale
+
+        def cons_jac(z):
+            a, b, c = corners(z)
+            g2, g3 = np.cross(c - a, U), np.cross(U, b - a)
+            J = np.zeros((len(fs), len(verts), 3))
+            for k, g in ((0, -g2 - g3), (1, g2), (2, g3)):
+                m = loc[Fl[:, k]] >= 0
+                J[np.where(m)[0], loc[Fl[m, k]]] += g[m]
+            return J.reshape(len(fs), -1) / scale
+
+        res = minimize(lambda z: 0.5 * np.sum((z - x0) ** 2), x0, jac=lambda z: z - x0, method="SLSQP",
+                       constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
+                       options={"maxiter": 200, "ftol": 1e-10})
+        ok = bool(cons(res.x).min() >= -1e-9)
+        Y = X.copy()
+        Y[verts] = res.x.reshape(-1, 3)
+        return ok, Y
+
     def transfer(self, source_deformed: np.ndarray, contacts: bool = True, reference: np.ndarray | None = None
                  ) -> np.ndarray:
         """Deformed target (N, 3) for one deformed source (N, 3) (S&P section 5, + contacts).
@@ -385,26 +498,30 @@ class DeformationTransfer:
         d, w = None, 0.0
         if C is not None:
             Sx = np.concatenate([S1, fourth_vertices(S1, F)])
-            d = C @ Sx
+            d0 = C @ Sx
 
-            goal = list(g_src)   # the opening to reach: the source's, or at most the lid contact's
-            if self.lid_contact_mm is not None:
-                for h in holes:
-                    if h > 0:        # eyes (hole 0 is the mouth)
-                        goal[h] = min(goal[h], self.lid_contact_mm - self.close_tol_mm)
+            goal = list(g_src)   # the opening to reach: the source's, or at most the lid / lip contact's
+            for h in holes:
+                limit = self.lip_contact_mm if h == 0 else self.lid_contact_mm   # hole 0 is the mouth
+                if limit is not None:
+                    goal[h] = min(goal[h], limit - self.close_tol_mm)
+            seal = self.lip_contact_mm is not None and 0 in holes and g_src[0] > goal[0]
+            offsets = [self.lip_offsets(d0)] if seal else [d0]
 
             def excess(Y):
                 g = self.gaps(Y, holes)
                 return max(g[h] - goal[h] for h in holes)
 
-            best = (excess(X), 0.0, X)
-            for cw in self.contact_weights:
-                if best[0] <= self.close_tol_mm:
-                    break
-                Y = self._solve(free, c, self.hold_, None, C, d, cw * self.scale_)[:n]
-                e = excess(Y)
-                if e < best[0] - 1e-9:
-                    best = (e, float(cw), Y)
+            best = (excess(X), 0.0, X, d0)
+            for dk in offsets:
+                for cw in self.contact_weights:
+                    if best[0] <= self.close_tol_mm:
+                        break
+                    Y = self._solve(free, c, self.hold_, None, C, dk, cw * self.scale_)[:n]
+                    e = excess(Y)
+                    if e < best[0] - 1e-9:
+                        best = (e, float(cw), Y, dk)
+            d = best[3]
             X, alpha = best[2], 1.0
             if best[0] > self.close_tol_mm:
                 X, alpha, e = self._scale_travel(best[2], holes, goal)
@@ -414,7 +531,22 @@ class DeformationTransfer:
         if self.untangle_iterations:
             X, k, nb = self.untangle(X, Q, c, C, d, w)
             self.last_.update(inverted_before=nb, untangle_passes=k)
+        if self.inject_rings:
+            X, fixed, rings = self.inject(X, Q)
+            self.last_.update(injectivity_repaired=fixed, injectivity_rings=rings)
         return X
+
+    def lip_offsets(self, d: np.ndarray) -> np.ndarray:
+        """The lip contact's offsets: the source's offsets ``d`` (k, 3) between the lip lines with
+        their height offset set to 0 (the lines meet in height; sideways and depth offsets kept).
+        Measured on ICT's base head (jawOpen + mouthClose): the inner lip lines are 7.5 mm apart in
+        height at the centre and cross by up to 2.9 mm towards the corners; a height shift of the
+        central rows alone (by 1-5x the opening to close) left the visible opening at 1.95 mm,
+        meeting everywhere closes it to 0.30 mm (contact weight 1) and moves the inner lip line by
+        up to 4.7 mm from ICT's own closed mouth (inside the mouth, the lip line's own vertices)."""
+        d = d.copy()
+        d[self.contact_hole_ == 0, 1] = 0.0
+        return d
 
     def _scale_travel(self, X: np.ndarray, holes: list[int], g_src: list[float]):
         """(shape, alpha, excess): the lids' / lips' travel scaled by the smallest alpha in
