@@ -166,6 +166,9 @@ def layout_stats(V3, F, uv, U0, lm: PointConstraints):
             "landmark_max_input": float(lm.residual(U0).max())}
 
 
+SPEED_REPEATS, SPEED_REPEAT_MAX_S = 3, 5.0
+
+
 def run_methods(V3, F, U0, lm, bnd_idx, bnd_pos, ilscm_fit, written_fit=None):
     """ILSCM, the thesis's ILSCM as written (``written_fit``), hard LSCM and the SLIM sweep (from
     its flip-free start; one run from the input layout, the earlier baseline) on one patch:
@@ -174,12 +177,23 @@ def run_methods(V3, F, U0, lm, bnd_idx, bnd_pos, ilscm_fit, written_fit=None):
     t = time.perf_counter()
     s = ilscm_fit()
     secs = time.perf_counter() - t
+    if written_fit is not None:
+        uv_w, it_w, n_w, secs_w = written_fit()
+        # the speed ratio from the best of SPEED_REPEATS interleaved runs of each (one run when
+        # either takes more than SPEED_REPEAT_MAX_S): single 10-100 ms timings on the shared
+        # machine moved the ratio of the same code by 2x between two runs
+        reps = 1
+        if max(secs, secs_w) <= SPEED_REPEAT_MAX_S:
+            for reps in range(2, SPEED_REPEATS + 1):
+                t = time.perf_counter()
+                ilscm_fit()
+                secs = min(secs, time.perf_counter() - t)
+                secs_w = min(secs_w, written_fit()[3])
     out.append(("ILSCM", s.uv_, secs, {"backend": s.backend_, "iterations": s.n_iter_, "solves": s.n_solves_, "factorizations": s.n_factorizations_,
                                        "final_lambda": s.lambda_, "converged": s.converged_}))
     if written_fit is not None:
-        uv_w, it_w, n_w, secs_w = written_fit()
         out.append(("ILSCM as written", uv_w, secs_w, {"iterations": it_w, "solves": n_w, "backend": "superlu (spsolve)",
-                                                       "speed_ratio": secs_w / secs,
+                                                       "speed_ratio": secs_w / secs, "timing_runs": reps,
                                                        "max_uv_difference": float(np.abs(uv_w - s.uv_).max())}))
     b, bc = vertex_constraints(lm, U0, bnd_idx, bnd_pos)
     t = time.perf_counter()
@@ -600,7 +614,7 @@ def markdown(rows, summary, load, diagnosis=(), targets=None, repro=None, unseen
              "embedding similarity-fitted to the input layout; `start_flips` its flips) except `SLIM p=1e+05 from input` (the "
              "earlier baseline: the input layout, folds included). `ILSCM as written`: the thesis's algorithm (section 3.2.3) "
              "implemented plainly (whole normal matrix assembled and solved from scratch by SuperLU every iteration), same "
-             "energy and constants; `speed_ratio` its seconds over ILSCM's, same process. The other runs are in ilscm.json. Times in seconds on this machine (2 shared cores; load average "
+             "energy and constants; `speed_ratio` its seconds over ILSCM's, same process, each the best of 3 interleaved runs (one run when either takes more than 5 s). The other runs are in ilscm.json. Times in seconds on this machine (2 shared cores; load average "
              f"{load[0]:.2f} before, {load[1]:.2f} after the run).", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:

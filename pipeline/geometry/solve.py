@@ -10,6 +10,7 @@ rejects as not positive definite falls back to SuperLU too.
 from __future__ import annotations
 
 import logging
+from functools import lru_cache
 from typing import Callable
 
 import numpy as np
@@ -19,8 +20,9 @@ import scipy.sparse.linalg as spla
 log = logging.getLogger("scan3dmm.geometry")
 
 
+@lru_cache(maxsize=1)
 def cholmod():
-    """scikit-sparse's CHOLMOD module, or None when it is not installed."""
+    """scikit-sparse's CHOLMOD module, or None when it is not installed (looked up once)."""
     try:
         from sksparse import cholmod as mod
     except ImportError:

@@ -330,7 +330,9 @@ class ILSCM:
         self.converged_ = dist0 * scale < 1e-9
         it, n_solves, steps = 0, 0, []
         zf = (U[:, 0] + 1j * U[:, 1])[F] if ctx.complex_form else None   # the accepted layout's corners
-        pr = Progress(self.max_iter, "ILSCM iterations", unit="iteration")
+        # progress lines (and their heartbeat thread, ~18 ms to start and join on a loaded
+        # machine: a third of a one-iteration face edit) only once the fit runs for a second
+        pr = None
         while not self.converged_ and it < self.max_iter and lam >= self.min_lambda and lam > 0:
             if n_solves == 0 or self.history_[-1]["accepted"]:
                 # E_D's rows and the xi anchor come from the previous accepted layout; a redone
@@ -365,7 +367,11 @@ class ILSCM:
                 lam /= 2.0
                 continue
             it += 1
-            pr.update(1, note=f"lambda {lam:.3g}")
+            if pr is None and time.perf_counter() - t0 > 1.0:
+                pr = Progress(self.max_iter, "ILSCM iterations", unit="iteration")
+                pr.update(it - 1)
+            if pr is not None:
+                pr.update(1, note=f"lambda {lam:.3g}")
             steps = (steps + [x - u_prev])[-2:]
             U, A, zf = Un, An, zf_new
             rec = self._record(it, lam, True, U, cons, e_d, 0, scale)
@@ -375,7 +381,8 @@ class ILSCM:
                      rec["landmark_max"], dist0 * scale)
             if rec["landmark_max"] < dist0 * scale / self.stop_ratio:
                 self.converged_ = True
-        pr.close()
+        if pr is not None:
+            pr.close()
         if self.final_3d and it > 0:
             U, A = self._final_3d_iteration(ctx, U, A, lam, it, cons, scale)
             n_solves += 1

@@ -84,20 +84,20 @@ class ComplexStepSystem:
         self.indptr = np.searchsorted(uniq // n, np.arange(n + 1)).astype(np.int32)
         nk, nnz = len(r), len(self.indices)
         off = np.tile(self.iu != self.ju, len(F))
-        # the scatter as two real sparse operators (a product per block entry -> the pattern):
+        # the scatter (a product per block entry -> its place in the pattern, one bincount as in
+        # StepSystem; no sparse operators to build, which cost a one-iteration edit ~10 ms):
         # the mirror entry is the conjugate, so the imaginary part enters it negated
-        rows = np.concatenate([inv[:nk], inv[nk:2 * nk][off]])
-        cols = np.concatenate([np.arange(nk), np.flatnonzero(off)])
-        sgn = np.concatenate([np.ones(nk), -np.ones(int(off.sum()))])
-        self.S_re = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(nnz, nk))
-        self.S_im = sp.csr_matrix((sgn, (rows, cols)), shape=(nnz, nk))
+        self.scatter = np.concatenate([inv[:nk], inv[nk:2 * nk][off]])
+        self.off, self.nnz = off, nnz
         self.diag_pos = inv[2 * nk:2 * nk + n]
         self.B_data = np.bincount(inv[2 * nk + n:], B.data, minlength=nnz)
 
     def matrix(self, g: np.ndarray, diag: np.ndarray) -> sp.csc_matrix:
         """H without the landmark term; ``g`` (m, 3) complex rows, ``diag`` (n,) real."""
         K = (np.conj(g[:, self.iu]) * g[:, self.ju]).ravel()      # H[row, col] = sum conj(g_row) g_col
-        data = self.S_re @ K.real + 1j * (self.S_im @ K.imag)
+        Ko = K[self.off]
+        data = (np.bincount(self.scatter, np.concatenate([K.real, Ko.real]), minlength=self.nnz)
+                + 1j * np.bincount(self.scatter, np.concatenate([K.imag, -Ko.imag]), minlength=self.nnz))
         data.real += self.B_data
         data.real[self.diag_pos] += diag
         return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
