@@ -264,7 +264,8 @@ def run_face_case(region, seed, subdivide=0):
     lt = prob.tgt.local_faces(len(F_t))[m_true.tri[src.vid]]
     res_truth = (lscm_residual(src.V, src.F, np.einsum("ij,ijk->ik", m_true.bary[src.vid], prob.tgt.uv[prob.tgt.F[lt]]))
                  if (lt >= 0).all() else float("nan"))
-    fit = lambda: ILSCM().fit(prob.U0, src.F, prob.landmarks, prob.boundary, prob.boundary_star)  # noqa: E731
+    # timed against the algorithm as written, which logs nothing: no progress lines (ILSCM.verbose)
+    fit = lambda: ILSCM(verbose=False).fit(prob.U0, src.F, prob.landmarks, prob.boundary, prob.boundary_star)  # noqa: E731
     written = lambda: ilscm_as_written(prob.U0, src.F, prob.landmarks, prob.boundary, prob.boundary_star)  # noqa: E731
     rows = []
     for method, uv, secs, extra in run_methods(src.V, src.F, prob.U0, prob.landmarks, prob.boundary.idx[:, 0],
@@ -516,7 +517,7 @@ def run_disk_case(h, d):
     one = lambda idx, t: PointConstraints(np.c_[idx, idx, idx], np.tile([1.0, 0, 0], (len(idx), 1)), t)  # noqa: E731
     lmc = one(lm, tgt)
     fit_with = lambda cls, kw: cls(**kw).fit(P, F, lmc, one(bnd, P[bnd]), PointConstraints.empty())  # noqa: E731
-    fit = lambda: fit_with(ILSCM, {})  # noqa: E731
+    fit = lambda: fit_with(ILSCM, {"verbose": False})  # noqa: E731
     name = f"disk-{len(F)}f-d{d}"
     rows = []
     fit_with(ILSCM, {})   # warm the imports and caches so the timed runs compare like with like

@@ -252,6 +252,10 @@ class ILSCM:
     backtrack: bool = False       # shorten a flipping step before halving lambda (beyond the thesis)
     backtrack_factor: float = 0.8  # of the largest flip-free step (Smith and Schaefer 2015; libigl SLIM)
     min_step: float = 0.5         # a shorter flip-free step is not taken: lambda is halved instead
+    # progress lines while fitting (core.progress; scikit-learn's ``verbose``). Off in the speed
+    # benchmark: starting and joining the heartbeat thread costs ~18 ms on the loaded machine, a
+    # third of a one-iteration face edit, and the algorithm as written it is timed against has none
+    verbose: bool = True
     uv_: np.ndarray | None = field(default=None, init=False)
     history_: list = field(default_factory=list, init=False)
     n_iter_: int = field(default=0, init=False)
@@ -330,9 +334,7 @@ class ILSCM:
         self.converged_ = dist0 * scale < 1e-9
         it, n_solves, steps = 0, 0, []
         zf = (U[:, 0] + 1j * U[:, 1])[F] if ctx.complex_form else None   # the accepted layout's corners
-        # progress lines (and their heartbeat thread, ~18 ms to start and join on a loaded
-        # machine: a third of a one-iteration face edit) only once the fit runs for a second
-        pr = None
+        pr = Progress(self.max_iter, "ILSCM iterations", unit="iteration") if self.verbose else None
         while not self.converged_ and it < self.max_iter and lam >= self.min_lambda and lam > 0:
             if n_solves == 0 or self.history_[-1]["accepted"]:
                 # E_D's rows and the xi anchor come from the previous accepted layout; a redone
@@ -367,9 +369,6 @@ class ILSCM:
                 lam /= 2.0
                 continue
             it += 1
-            if pr is None and time.perf_counter() - t0 > 1.0:
-                pr = Progress(self.max_iter, "ILSCM iterations", unit="iteration")
-                pr.update(it - 1)
             if pr is not None:
                 pr.update(1, note=f"lambda {lam:.3g}")
             steps = (steps + [x - u_prev])[-2:]
