@@ -84,13 +84,17 @@ def vertex_components(F: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
     """Connected components of the vertex graph of the faces (``scipy.sparse.csgraph``, linear
     time): ``(count, label per vertex)``; unreferenced vertices are components of their own.
     Faces joined only through a vertex fall in one component (the same as joined through an edge
-    once non-manifold vertices are split or removed)."""
+    once non-manifold vertices are split or removed). Two edges per face, (v0, v1) and (v1, v2),
+    connect its three corners: a third fewer graph entries than all three, the same components
+    (scipy numbers them by their lowest vertex, whatever the edges)."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
     F = _index_array(F)
-    E = _edges(F)
-    A = sp.coo_matrix((np.ones(len(E), np.int8), (E[:, 0], E[:, 1])), shape=(n_vertices, n_vertices)).tocsr()
+    rows = np.concatenate([F[:, 0], F[:, 1]])
+    cols = np.concatenate([F[:, 1], F[:, 2]])
+    A = sp.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n_vertices, n_vertices)).tocsr()
+    del rows, cols
     return connected_components(A, directed=False)
 
 
@@ -433,7 +437,10 @@ def clean_scan(path: str, params: CleanParams | None = None):
         # Faces that still cannot be oriented consistently with their neighbours (a locally
         # non-orientable patch) and zero-area slivers from hole filling are cut out; the hole
         # they leave is closed on the next pass.
-        bad = np.union1d(conflicts, np.flatnonzero(_face_areas(mesh.V, mesh.F) < S.AREA_EPS_MM2))
+        # (only the faces hole filling made can be slivers: the others passed ``remove_bad_faces``
+        # and no vertex moves after the merge)
+        made = np.flatnonzero(~mesh.born)
+        bad = np.union1d(conflicts, made[_face_areas(mesh.V, mesh.F[made]) < S.AREA_EPS_MM2])
         topo = mesh.topology()
         if len(bad) or topo["non_manifold_edges"] or topo["non_manifold_vertices"]:
             keep = np.ones(len(mesh.F), bool)

@@ -26,7 +26,7 @@ def scan_size(vertices: np.ndarray, faces: np.ndarray | None = None) -> float:
 
     V = np.asarray(vertices, float)
     if faces is not None and len(faces):
-        F = np.asarray(faces, np.int64)
+        F = np.asarray(faces)        # int32 as the clean arrays hold them: no int64 copy
         ncomp, lab = vertex_components(F, len(V))
         big = np.bincount(lab[F[:, 0]], minlength=ncomp).argmax()
         used = np.zeros(len(V), bool)
