@@ -184,20 +184,57 @@ def fit_shape_prior(base, surface: ScanSurface, landmarks: np.ndarray | None, n_
 
 def _bounded_step(H: np.ndarray, g: np.ndarray, e: np.ndarray, k_id: int, bounds) -> np.ndarray:
     """Gauss-Newton step d minimising 1/2 d^T H d - g^T d with the expression weights e + d_e
-    kept in ``bounds`` (the other parameters free): lsq_linear on the Cholesky factor of H."""
-    from scipy.linalg import cho_factor, solve_triangular
-    from scipy.optimize import lsq_linear
+    kept in ``bounds`` (the other parameters free).
+
+    Solved by the primal-dual active-set method for box-constrained QPs (Hintermueller, Ito,
+    Kunisch 2002; Kunisch & Rendl 2003): with multipliers mu = g - H d, guess the active sets
+    A+ = {d_i + mu_i / c_i > hi_i}, A- = {d_i + mu_i / c_i < lo_i} (c_i = H_ii), fix those d_i at their bound,
+    solve the free block H_II d_I = g_I - H_IA d_A (one Cholesky of at most 160 x 160), repeat
+    until the sets no longer change; the result satisfies the KKT conditions exactly (checked).
+    Hand-written (a dozen lines): scipy has no dense box-QP solver, and its BVLS
+    (``lsq_linear(method="bvls")`` on the Cholesky factor of H, Stark & Parker 1995), which gives
+    the same unique minimiser, calls an SVD least squares ~25 times per step: it was half of the
+    wrap's shape-prior CPU. BVLS stays the fallback should the active sets cycle."""
+    from scipy.linalg import cho_factor, cho_solve
 
     lo_e, hi_e = (float(b) for b in bounds)
     P = len(g)
-    L, _ = cho_factor(H, lower=True)
-    L = np.tril(L)
-    rhs = solve_triangular(L, g, lower=True)
     lo, hi = np.full(P, -np.inf), np.full(P, np.inf)
     ne = len(e)
     lo[k_id:k_id + ne] = lo_e - e
     hi[k_id:k_id + ne] = hi_e - e
-    # Weights already outside the box (a caller's start) may only move back towards it.
     lo, hi = np.minimum(lo, 0.0), np.maximum(hi, 0.0)
-    return lsq_linear(L.T, rhs, bounds=(lo, hi), method="bvls", tol=1e-12).x
+    d = cho_solve(cho_factor(H), g)
+    mu = np.zeros(P)
+    c = np.diag(H)  # per-variable c_i = H_ii (a scalar c cycles: H's diagonal spans 1e-1..1e5)
+    up = lw = np.zeros(P, bool)
+    for _ in range(50):
+        up_new, lw_new = d + mu / c > hi, d + mu / c < lo
+        if _ > 0 and np.array_equal(up_new, up) and np.array_equal(lw_new, lw):
+            break
+        up, lw = up_new, lw_new
+        act = up | lw
+        d = np.where(up, hi, np.where(lw, lo, 0.0))
+        free = ~act
+        if free.any():
+            Hf = H[np.ix_(free, free)]
+            d[free] = cho_solve(cho_factor(Hf), g[free] - H[np.ix_(free, act)] @ d[act])
+        mu = np.where(act, g - H @ d, 0.0)
+    scale = max(float(np.abs(g).max()), 1e-12)
+    kkt = (np.all(d <= hi + 1e-12) and np.all(d >= lo - 1e-12) and np.all(mu[up] >= -1e-9 * scale)
+           and np.all(mu[lw] <= 1e-9 * scale) and np.array_equal(d + mu / c > hi, up) and np.array_equal(d + mu / c < lo, lw))
+    if kkt:
+        return d
+    log.debug("shape prior: active-set QP did not settle, BVLS fallback")
+    return _bounded_step_bvls(H, g, lo, hi)
 
+
+def _bounded_step_bvls(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The same step by BVLS: lsq_linear on the Cholesky factor of H (H = L L^T)."""
+    from scipy.linalg import cho_factor, solve_triangular
+    from scipy.optimize import lsq_linear
+
+    L, _ = cho_factor(H, lower=True)
+    L = np.tril(L)
+    rhs = solve_triangular(L, g, lower=True)
+    return lsq_linear(L.T, rhs, bounds=(lo, hi), method="bvls", tol=1e-12).x
