@@ -77,16 +77,15 @@ LANDED = {"prior_expressions": ["jawOpen"], "prior_expression_bounds": None, "pr
           "stiffness": [10.0, 1.0], "landmark_weight": [3.0, 0.0], "max_distance_mm": [10.0, 3.0], "max_iter": 5}
 # The wrap and stabilizer at the start of this round (issue 12, second pass): the baseline.
 CURRENT = {"stiffness": [10.0, 3.0, 1.0, 0.3], "landmark_weight": [3.0, 0.0, 0.0, 0.0],
-           "max_distance_mm": [10.0, 5.0, 3.0, 3.0], "max_iter": 5}
+           "max_distance_mm": [10.0, 5.0, 3.0, 3.0], "max_iter": 5, "backward_weight": [0.0, 0.0, 0.0, 0.0]}
 CURRENT_STABILIZER = {"neutralize_rounds": 1, "min_weight": 0.02}
-# The candidate of this round: a second expression-removal round (chosen on dev; not made the
-# default: no gain on the report seed, see the stabilizer's docstring).
-NEW_STABILIZER = {"neutralize_rounds": 2}
-# The candidate of this round (issue 12 item 4, sliding on the bump rows): landmarks kept at the
-# fine NICP levels (beta 1) with a Geman-McClure weight per landmark (tau 1 mm), so a landmark
-# that agrees with the surface fit keeps steering the tangential placement and one millimetres
-# off (detected) drops out.
-NEW = {"landmark_weight": [3.0, 1.0, 1.0, 1.0], "landmark_robust_mm": 1.0}
+# The stabilizer is the current one for both (round 6 compares wraps only).
+NEW_STABILIZER = CURRENT_STABILIZER
+# The candidate of round 6 (issue 12 item 4): ``Wrapper()`` defaults, i.e. bidirectional
+# correspondences at the fine NICP levels (``PRIOR_SCHEDULE["backward_weight"]``, mu 2 at alpha
+# 1, 0.3; chosen on the dev seed). Round 5's candidate (fine-level robust landmarks) and the final
+# projection (``projection_smoothness``) stay options, run with --variant.
+NEW = {}
 PRIOR_ONLY = {"stiffness": [1e4], "landmark_weight": [0.0], "max_distance_mm": [3.0], "max_iter": 1}
 SETS = ("ict_neutral", "ict_expression", "surrey", "surrey_expression", "meshmonk")
 
@@ -311,12 +310,23 @@ def main(argv=None):
                 row = {"set": set_name, "scan": it["scan"], "landmarks": kind_,
                        "detected_commit": it["detected_commit"] if kind_ == "detected" else None}
                 done = {}  # methods with the same Wrapper settings share the wrap (timed once)
+                priors = {}  # methods with the same prior settings share the prior fit (its CPU counted in each)
                 for mname, (w, stab) in methods.items():
                     key = json.dumps(w.params_, sort_keys=True, default=str)
                     t = time.perf_counter()
+                    tc = time.process_time()
                     try:
                         if key not in done:
-                            done[key] = (w.wrap(V0, Fs, lm), None)
+                            pk = w.prior_key()
+                            shared = priors.get(pk)
+                            r_ = w.wrap(V0, Fs, lm, prior=None if shared is None else shared[:2])
+                            if shared is None:
+                                priors[pk] = (r_.prior_vertices, r_.prior, r_.metrics["cpu_seconds_prior"],
+                                              r_.metrics["seconds_prior"])
+                            else:  # count the shared prior fit's time as this method's own
+                                r_.seconds_ = time.perf_counter() - t + shared[3]
+                                r_.cpu_seconds_ = time.process_time() - tc + shared[2]
+                            done[key] = (r_, None)
                     except Exception as exc:  # noqa: BLE001 - a failure is a result
                         done[key] = (None, f"{type(exc).__name__}: {exc}")
                     if done[key][0] is None:
@@ -325,10 +335,12 @@ def main(argv=None):
                     res = done[key][0]
                     if not hasattr(res, "seconds_"):
                         res.seconds_ = time.perf_counter() - t
+                        res.cpu_seconds_ = time.process_time() - tc
                     dt = res.seconds_
                     V = apply(to_mm, res.vertices)
                     m = evaluate(base, V, truth, ss, scan_mm, lm_rec, face, core, visible)
                     m["seconds"] = dt
+                    m["cpu_seconds"] = res.cpu_seconds_
                     m["expressions"] = {k: round(v, 3) for k, v in res.prior.items()
                                         if k in base.expression_names and abs(v) > 0.05}
                     if truth.neutral is not None:
@@ -398,7 +410,7 @@ def main(argv=None):
 
 
 KEYS = ("mean", "p95", "max", "observed_mean", "observed_p95", "normal_mean", "tangential_mean", "surface_mean", "surface_p95", "scan_p95", "lm_wrap",
-        "lm_stage", "mouth", "mouth_face", "mouth_unstabilized", "seconds", "stabilize_seconds", "expression_error",
+        "lm_stage", "mouth", "mouth_face", "mouth_unstabilized", "seconds", "cpu_seconds", "stabilize_seconds", "expression_error",
         "expression_spurious")
 
 
@@ -442,7 +454,7 @@ def markdown(out):
           + (f" Skipped (source absent): {', '.join(out['skipped_sets'])}." if out["skipped_sets"] else ""), "",
           *([out["note"], ""] if out.get("note") else []),
           "| set | landmarks | method | n | face mean | p95 | max | observed mean | normal / tangential | "
-          "surface mean / p95 | scan p95 | lm wrap / stage | mouth (face) | s/scan |",
+          "surface mean / p95 | scan p95 | lm wrap / stage | mouth (face) | s/scan (CPU) |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def f(v, k, fmt="{:.3f}"):
@@ -460,7 +472,7 @@ def markdown(out):
                       f"{f(v, 'max', '{:.2f}')} | {f(v, 'observed_mean')} | {f(v, 'normal_mean')} / {f(v, 'tangential_mean')} | "
                       f"{f(v, 'surface_mean')} / {f(v, 'surface_p95')} | "
                       f"{f(v, 'scan_p95')} | {f(v, 'lm_wrap', '{:.2f}')} / {f(v, 'lm_stage', '{:.2f}')} | "
-                      f"{f(v, 'mouth')} ({f(v, 'mouth_face')}) | {f(v, 'seconds', '{:.1f}')} |")
+                      f"{f(v, 'mouth')} ({f(v, 'mouth_face')}) | {f(v, 'seconds', '{:.1f}')} ({f(v, 'cpu_seconds', '{:.1f}')}) |")
     st = [(k, m, v["stabilize_seconds"]) for k, ent in out["summary"].items() for m, v in ent.items()
           if isinstance(v, dict) and "stabilize_seconds" in v]
     if st:
@@ -525,10 +537,11 @@ def markdown(out):
            "the same identity (no vertex correspondence). `landed` (with --landed) = identity + jawOpen prior "
            "(unbounded), NICP alpha 10, 1, jaw-closing stabilizer; `current` = the wrap at the start of this round "
            "(identity + 53 ICT expressions in [0, 1], NICP alpha 10, 3, 1, 0.3) with the stabilizer removing the "
-           "wrap's expression once; `new` = the wrap with `NEW` (landmarks kept at the fine NICP levels, beta 3, 1, 1, 1, "
-           "with a Geman-McClure weight per landmark, tau 1 mm; an option, not the default) and "
-           "`MouthStabilizer(neutralize_rounds=2)` (a second expression-removal round, an option since session 4); "
-           "methods with the same settings share one wrap, timed once. `s/scan` = wrap seconds per scan on the loaded 2-core machine.", ""]
+           "wrap's expression once (template->scan correspondences only); `new` = `Wrapper()` defaults: the same "
+           "plus scan->template correspondences at the two fine levels (mu 2 at alpha 1, 0.3; "
+           "`PRIOR_SCHEDULE['backward_weight']`), same stabilizer; both on the active-set prior QP (the same minimiser "
+           "as the BVLS of earlier rounds to 1e-12). Methods with the same settings share one wrap, timed once; "
+           "methods with the same prior settings share the prior fit (its time counted in each). `s/scan (CPU)` = wrap wall seconds per scan on the loaded 2-core machine (process CPU seconds, all threads, which the load does not inflate).", ""]
     return "\n".join(md)
 
 

@@ -411,3 +411,34 @@ def test_robust_landmark_weight_and_tangential_relaxation(base):
     assert lap(V) < 0.5 * lap(slid), (lap(V), lap(slid))
     assert np.linalg.norm(V - GV, axis=1)[face].mean() < 0.8 * np.linalg.norm(slid - GV, axis=1)[face].mean()
     assert np.abs(surf.match(V, n)[2][face]).max() < 1e-3  # still on the scan
+
+
+def test_bidirectional_correspondences_and_final_projection_reach_a_sharp_bump(base):
+    """A narrow bump on the cheek (radius 6 mm, 5 mm high) under a stiff level: template->scan
+    matches alone leave its top uncovered; scan->template matches pull the template up into it
+    (scan-to-wrap distance over the bump falls, a little: the stiffness, not the correspondences, holds
+    it back), and the final Laplacian-regularised projection
+    puts the wrap onto the scan (wrap-to-scan distance falls) without moving it off the truth."""
+    from pipeline.geometry.topology import vertex_normals
+    from pipeline.wrap.nicp import OptimalStepNICP
+
+    GV0 = _identity(base, 41, 0.5)
+    mid = GV0[base.landmarks68[3]] * 0.6 + GV0[base.landmarks68[30]] * 0.4  # inside the head, under the cheek
+    k = int(np.argmin(np.linalg.norm(GV0 - mid, axis=1) + 1e3 * ~base.face_mask))  # the cheek vertex over it
+    c, nk = GV0[k], vertex_normals(GV0, base.faces.astype(np.int64))[k]
+    bump = lambda X: 5.0 * np.exp(-((X - c) ** 2).sum(-1) / (2 * 6.0 ** 2))[:, None] * nk  # noqa: E731
+    GV = GV0 + bump(GV0)
+    scan = _scan(base, GV)
+    kw = dict(stiffness=[3.0], landmark_weight=[0.0], max_distance_mm=[10.0], max_iter=3)
+    fwd, bid, proj = (OptimalStepNICP(**kw, **extra).fit(base.vertices, base.faces)
+                      .register(scan.vertices, scan.faces, init_vertices=GV0)
+                      for extra in ({}, {"backward_weight": [2.0]}, {"projection_smoothness": 1.0}))
+    near = np.linalg.norm(scan.vertices - c, axis=1) < 8.0   # the scan's bump
+    sw = {n: np.linalg.norm(ScanSurface(r.vertices, base.faces).closest(scan.vertices[near])[0]
+                            - scan.vertices[near], axis=1).mean() for n, r in (("fwd", fwd), ("bid", bid))}
+    tip = np.linalg.norm(GV0 - c, axis=1) < 8.0
+    ws = {n: r.distance[tip].mean() for n, r in (("fwd", fwd), ("proj", proj))}
+    assert ws["proj"] < 0.5 * ws["fwd"], ws
+    err = {n: np.linalg.norm(r.vertices - GV, axis=1)[base.face_mask].mean() for n, r in (("fwd", fwd), ("proj", proj))}
+    assert sw["bid"] < 0.99 * sw["fwd"], sw  # measured 2.565 vs 2.628 mm: the data rows' weight is capped at 1
+    assert err["proj"] < 1.05 * err["fwd"], err

@@ -64,6 +64,28 @@ class ScanSurface:
         _, tri, _, pts = self.index.query(np.asarray(points, float) * self._scale + self._center)
         return (pts - self._center) / self._scale, tri, self.flip * self.face_normals[tri]
 
+    def samples(self, max_samples: int = 20000):
+        """Scan vertices off the boundary faces (at most ``max_samples``, a fixed random subset)
+        and their area-weighted vertex normals, in this view's coordinates: the scan side of
+        bidirectional correspondences (``wrap.nicp``)."""
+        if getattr(self, "_samples", None) is None or self._samples[0] != max_samples:
+            v = self.vertices.astype(float)
+            f = self.faces.astype(np.int64)
+            fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # area-weighted
+            vn = np.zeros_like(v)
+            for k in range(3):
+                np.add.at(vn, f[:, k], fn)
+            vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-20)
+            keep = np.zeros(len(v), bool)
+            keep[f[~self.on_boundary].ravel()] = True
+            keep[f[self.on_boundary].ravel()] = False
+            idx = np.flatnonzero(keep)
+            if len(idx) > max_samples:
+                idx = np.sort(np.random.default_rng(0).choice(idx, max_samples, replace=False))
+            self._samples = (max_samples, v[idx], vn[idx])
+        _, v, vn = self._samples
+        return (v - self._center) / self._scale, self.flip * vn
+
     def match(self, points: np.ndarray, normals: np.ndarray, max_distance: float = np.inf,
               max_angle_deg: float = 90.0, reject_boundary: bool = True):
         """Closest points with rejection; returns ``(targets, valid, distance)``.

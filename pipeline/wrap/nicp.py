@@ -22,6 +22,28 @@ converges to its fixed point only as fast as stiffness spreads the surrounding m
 slowly at low stiffness, so a hole keeps roughly the shape reached at the stiffer levels (the
 behaviour one wants over missing data).
 
+Bidirectional correspondences (Amberg et al. 2007 section 3.2 uses template->scan only; Li,
+Sumner, Pauly 2008 and Li et al. 2009 add scan->template closest points): at the levels where
+``backward_weight`` mu > 0, every scan sample s_j (off the scan boundary) is matched to its
+closest point p_j on the current template (triangle t_j, barycentric b_jk), rejected when the
+template normal there and the scan normal differ by more than ``max_angle_deg`` or when it is
+farther than the level's ``max_distance_mm``. The term mu sum_j ||sum_k b_jk v_k - s_j||^2 is
+linearised per vertex by moving the triangle rigidly: vertex k collects weight
+m_k = r sum_j b_jk (r = accepted template matches / accepted scan samples, so mu = 1 weighs
+both directions alike) and target v_k + sum_j b_jk (s_j - p_j) / sum_j b_jk. It is merged with
+the template->scan target u_k (weight w_k in {0, 1}) into one row,
+t_k = (w_k u_k + mu m_k q_k) / (w_k + mu m_k), blended with weight min(1, w_k + mu m_k) as
+above, so the factorization stays the template's. Scan regions the template->scan matches miss
+(a bump's tip, the far side of a crease) then pull the nearest template vertices.
+
+Final projection (``projection_smoothness`` lambda, None: off; the last step of Li et al. 2009
+and of commercial wrappers): after the last level the vertices V0 are moved to
+argmin_V sum_i w_i ||v_i - c_i||^2 + lambda ||L (V - V0)||^2, c_i the closest scan point (the
+same rejections; rejected rows keep v_i), L the uniform graph Laplacian of the template
+(``relax.uniform_laplacian``): each vertex goes onto the scan while the Laplacian term keeps
+the NICP result's local shape and vertex distribution. (I + lambda L^T L) is factorized once per
+template; ``projection_iterations`` rounds re-query the closest points.
+
 Coordinates are normalised internally (template centroid, RMS radius 1) so the stiffness
 schedule does not depend on the unit or head size.
 """
@@ -37,6 +59,7 @@ import scipy.sparse as sp
 from ..geometry.topology import vertex_normals
 from ..core.progress import progress
 from ..face.surface import ScanSurface
+from ..geometry.closest import ClosestPointIndex
 from ..geometry.solve import spd_factor
 
 log = logging.getLogger("scan3dmm.wrap")
@@ -93,12 +116,18 @@ class OptimalStepNICP:
         levels. It enters through the same target blending as the confidence (no new
         factorization). Meant for a template already placed (a shape-prior start): far from the
         scan every landmark is "far" and would lose its pull.
+    backward_weight : None or mu per level: weight of the scan->template correspondences
+        (0 at a level: template->scan only).
+    backward_samples : at most this many scan samples (a fixed random subset) per iteration.
+    projection_smoothness : None or lambda of the final per-vertex projection.
+    projection_iterations : closest-point rounds of the final projection.
     """
 
     def __init__(self, stiffness=(30.0, 10.0, 3.0, 1.0), landmark_weight=(3.0, 2.0, 1.0, 0.5),
                  max_iter=5, tol_mm=0.02, max_distance_mm=(20.0, 10.0, 5.0, 3.0), max_angle_deg=90.0,
                  gamma=1.0, boundary_rings=1, point_to_plane=True, reject_boundary=True, refactor_fraction=None,
-                 landmark_robust_mm=None):
+                 landmark_robust_mm=None, backward_weight=None, backward_samples=20000,
+                 projection_smoothness=None, projection_iterations=2):
         if not (len(stiffness) == len(landmark_weight) == len(max_distance_mm)):
             raise ValueError("stiffness, landmark_weight and max_distance need one value per level")
         self.stiffness = tuple(float(a) for a in stiffness)
@@ -113,6 +142,12 @@ class OptimalStepNICP:
         self.reject_boundary = bool(reject_boundary)
         self.refactor_fraction = None if refactor_fraction is None else float(refactor_fraction)
         self.landmark_robust_mm = None if landmark_robust_mm is None else float(landmark_robust_mm)
+        if backward_weight is not None and len(backward_weight) != len(stiffness):
+            raise ValueError("backward_weight needs one value per level")
+        self.backward_weight = None if backward_weight is None else tuple(float(m) for m in backward_weight)
+        self.backward_samples = int(backward_samples)
+        self.projection_smoothness = None if projection_smoothness is None else float(projection_smoothness)
+        self.projection_iterations = int(projection_iterations)
 
     # -- template -----------------------------------------------------------------------
     def fit(self, vertices: np.ndarray, faces: np.ndarray, landmark_index=None, landmark_scale=None):
@@ -175,6 +210,49 @@ class OptimalStepNICP:
             B = B + beta * beta * (self.DL_.T @ (self.lm_scale_[:, None] * UL))
         return B
 
+    def _backward(self, surface: ScanSurface, cur: np.ndarray, nrm: np.ndarray, dmax: float, n_forward: int):
+        """Scan->template correspondences as per-vertex weights ``m`` (n,) and targets ``q``
+        (n, 3) (see the module docstring)."""
+        S, SN = surface.samples(self.backward_samples)
+        idx = ClosestPointIndex(cur, self.faces_)
+        d, tri, bary, P = idx.query(S)
+        fv = self.faces_[tri]
+        tn = np.einsum("nk,nkd->nd", bary, nrm[fv])
+        tn /= np.maximum(np.linalg.norm(tn, axis=1, keepdims=True), 1e-12)
+        ok = (d <= dmax) & (np.einsum("ij,ij->i", tn, SN) >= np.cos(np.deg2rad(self.max_angle_deg)))
+        n = self.n_
+        m = np.zeros(n)
+        q = np.zeros((n, 3))
+        if not ok.any():
+            return m, cur
+        b, f, r = bary[ok], fv[ok], (S - P)[ok]
+        np.add.at(m, f.ravel(), b.ravel())
+        for k in range(3):
+            np.add.at(q, f[:, k], b[:, k:k + 1] * r)
+        q = cur + q / np.maximum(m, 1e-12)[:, None]
+        m *= max(n_forward, 1) / ok.sum()
+        return m, q
+
+    def _project(self, surface: ScanSurface, V0: np.ndarray, dmax: float) -> np.ndarray:
+        """Final per-vertex projection with a Laplacian smoothness term (module docstring)."""
+        lam = self.projection_smoothness
+        key = ("projection", lam)
+        if key not in self._factors:
+            from .relax import uniform_laplacian
+
+            L = uniform_laplacian(self.faces_, self.n_)
+            self._lap = L
+            self._factors[key] = spd_factor((sp.identity(self.n_) + lam * (L.T @ L)).tocsc())
+        L, lu = self._lap, self._factors[key]
+        LtLV0 = lam * (L.T @ (L @ V0))
+        V = V0
+        for _ in range(self.projection_iterations):
+            tgt, valid, _ = surface.match(V, vertex_normals(V, self.faces_), dmax, self.max_angle_deg,
+                                          self.reject_boundary)
+            C = np.where(valid[:, None], tgt, V)
+            V = lu(C + LtLV0)
+        return V
+
     # -- registration -------------------------------------------------------------------
     def register(self, scan_vertices: np.ndarray, scan_faces: np.ndarray, landmarks=None,
                  landmark_confidence=None, init_vertices=None, surface: ScanSurface | None = None) -> NICPResult:
@@ -228,7 +306,16 @@ class OptimalStepNICP:
                     w_fact = valid.copy()
                     lu = self._factor_weighted(level, w_fact.astype(float))
                     log.debug("wrap: level %d iter %d re-factorized (%.1f%% matched)", level, it, 100 * valid.mean())
-                if w_fact is None:
+                mu = 0.0 if self.backward_weight is None else self.backward_weight[level]
+                if mu > 0 and w_fact is None:
+                    m, q = self._backward(surface, cur, nrm, dmax, int(valid.sum()))
+                    wf = valid.astype(float)
+                    ctot = wf + mu * m
+                    tgt = np.where((ctot > 0)[:, None], (wf[:, None] * tgt + (mu * m)[:, None] * q)
+                                   / np.maximum(ctot, 1e-12)[:, None], cur)
+                    w = np.minimum(ctot, 1.0)[:, None]
+                    U = w * tgt + (1.0 - w) * cur
+                elif w_fact is None:
                     w = valid.astype(float)[:, None]
                     U = w * tgt + (1.0 - w) * cur
                 else:  # rows of weight 0 in A ignore U; newly rejected rows blend to the vertex
@@ -252,6 +339,8 @@ class OptimalStepNICP:
                 if moved * s < self.tol_mm:
                     break
         cur = np.einsum("ij,ijk->ik", self.Vh_, X.reshape(n, 4, 3))
+        if self.projection_smoothness is not None:
+            cur = self._project(surface, cur, self.max_distance_mm[-1] / s)
         _, valid, dist = surface.match(cur, vertex_normals(cur, self.faces_), self.max_distance_mm[-1] / s,
                                        self.max_angle_deg)
         out = cur * s + c

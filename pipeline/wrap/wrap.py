@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import inspect
+import json
 import logging
 import time
 from collections import OrderedDict
@@ -57,6 +58,11 @@ PRIOR_SCHEDULE = {
     "landmark_weight": [3.0, 0.0, 0.0, 0.0],
     "max_distance_mm": [10.0, 5.0, 3.0, 3.0],
     "max_iter": 5,
+    # Scan->template correspondences at the two fine levels (issue 12 round 6, dev seed 1201, GT
+    # landmarks, mu 0 / 0.5 / 1 / 2 at alpha 1, 0.3): ICT expression head face mean 0.217 / 0.213 /
+    # 0.211 / 0.210 mm (p95 0.592 -> 0.569, scan p95 0.189 -> 0.161), neutral + bumps 0.676 ->
+    # 0.676 (normal part 0.141 -> 0.140; the tangential sliding stays); +0.5 s CPU a scan.
+    "backward_weight": [0.0, 0.0, 2.0, 2.0],
 }
 
 # NICP alone (no shape prior, for heads outside the ICT span): a longer coarse-to-fine schedule
@@ -71,7 +77,8 @@ NICP_ALONE = {
 
 
 NICP_KEYS = ("stiffness", "landmark_weight", "max_iter", "max_distance_mm", "max_angle_deg", "boundary_rings",
-             "reject_boundary", "jaw_landmark_scale", "ear_landmark_scale", "refactor_fraction", "landmark_robust_mm")
+             "reject_boundary", "jaw_landmark_scale", "ear_landmark_scale", "refactor_fraction", "landmark_robust_mm",
+             "backward_weight", "backward_samples", "projection_smoothness", "projection_iterations")
 
 
 def _hashable(v):
@@ -102,6 +109,7 @@ class WrapResult:
     valid: np.ndarray          # per-vertex accepted match in the last iteration
     prior: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
+    prior_vertices: np.ndarray | None = None  # the shape-prior fit NICP started from (base frame, mm)
 
 
 class Wrapper:
@@ -128,7 +136,10 @@ class Wrapper:
     ``max_iter`` per level (None: ``PRIOR_SCHEDULE``, or ``NICP_ALONE`` without a prior);
     ``jaw_landmark_scale`` (iBUG jaw points follow the silhouette: trusted less),
     ``ear_landmark_scale``, ``refactor_fraction`` (None: template factorizations; f: re-weight
-    per level), ``landmark_robust_mm`` (Geman-McClure landmark weights, None: off).
+    per level), ``landmark_robust_mm`` (Geman-McClure landmark weights, None: off),
+    ``backward_weight`` (scan->template correspondences per level, None: off; ``backward_samples``
+    scan samples), ``projection_smoothness`` (final per-vertex projection with a Laplacian term,
+    None: off; ``projection_iterations`` rounds).
     Relaxation (``relax.tangential_relax``): ``relax_iterations`` (0: off) towards the Laplacian
     coordinates of ``relax_reference`` ("prior" fit or "template"), step ``relax_step``.
     """
@@ -138,7 +149,8 @@ class Wrapper:
                  prior_expression_bounds=(0.0, 1.0), prior_expression_prior=0.1, prior_expression_l1=10.0,
                  stiffness=None, landmark_weight=None, max_distance_mm=None, max_iter=None, max_angle_deg=90.0,
                  boundary_rings=1, reject_boundary=True, jaw_landmark_scale=0.5, ear_landmark_scale=1.0,
-                 refactor_fraction=None, landmark_robust_mm=None, relax_iterations=0, relax_reference="prior",
+                 refactor_fraction=None, landmark_robust_mm=None, backward_weight=None, backward_samples=20000,
+                 projection_smoothness=None, projection_iterations=2, relax_iterations=0, relax_reference="prior",
                  relax_step=0.5):
         self.prior_modes = prior_modes
         self.prior_iterations = prior_iterations
@@ -162,6 +174,10 @@ class Wrapper:
         self.ear_landmark_scale = ear_landmark_scale
         self.refactor_fraction = refactor_fraction
         self.landmark_robust_mm = landmark_robust_mm
+        self.backward_weight = backward_weight
+        self.backward_samples = backward_samples
+        self.projection_smoothness = projection_smoothness
+        self.projection_iterations = projection_iterations
         self.relax_iterations = relax_iterations
         self.relax_reference = relax_reference
         self.relax_step = relax_step
@@ -179,6 +195,8 @@ class Wrapper:
             raise ValueError(f"relax_reference must be 'prior' or 'template', got {self.relax_reference!r}")
         p = self.get_params()
         schedule = NICP_ALONE if p["prior_modes"] == 0 else PRIOR_SCHEDULE
+        if p["stiffness"] is not None and p["backward_weight"] is None:
+            p["backward_weight"] = [0.0] * len(p["stiffness"])  # a schedule of one's own: no backward rows
         p.update({k: schedule[k] for k in schedule if p[k] is None})
         if p["prior_expression_bounds"] is not None:
             p["prior_expression_bounds"] = [float(b) for b in p["prior_expression_bounds"]]
@@ -211,16 +229,32 @@ class Wrapper:
                 max_distance_mm=p["max_distance_mm"], max_angle_deg=p["max_angle_deg"],
                 boundary_rings=p["boundary_rings"], reject_boundary=p["reject_boundary"],
                 refactor_fraction=p["refactor_fraction"],
-                landmark_robust_mm=p["landmark_robust_mm"]).fit(self.base_.vertices, self.base_.faces, idx, scale)
+                landmark_robust_mm=p["landmark_robust_mm"], backward_weight=p["backward_weight"],
+                backward_samples=p["backward_samples"], projection_smoothness=p["projection_smoothness"],
+                projection_iterations=p["projection_iterations"]).fit(self.base_.vertices, self.base_.faces, idx, scale)
             while len(_NICP_CACHE) > NICP_CACHE_SIZE:
                 _NICP_CACHE.popitem(last=False)
         return _NICP_CACHE[key]
 
-    def wrap(self, vertices: np.ndarray, faces: np.ndarray, lms: ScanLandmarks) -> WrapResult:
-        """Register the base head onto a scan given in the base frame (mm)."""
+    PRIOR_KEYS = ("prior_modes", "prior_iterations", "prior_landmark_weight", "prior_landmark_iterations",
+                  "prior_fit_pose", "prior_robust_mm", "prior_sigma_mm", "prior_expressions", "prior_expression_bounds",
+                  "prior_expression_prior", "prior_expression_l1", "boundary_rings", "jaw_landmark_scale",
+                  "ear_landmark_scale")
+
+    def prior_key(self) -> str:
+        """The settings the shape-prior fit depends on (two Wrappers with the same key fit the same
+        prior on the same scan; ``max_distance_mm[0]`` enters too)."""
+        p = self.params_
+        return json.dumps([p[k] for k in self.PRIOR_KEYS] + [float(p["max_distance_mm"][0])], default=str)
+
+    def wrap(self, vertices: np.ndarray, faces: np.ndarray, lms: ScanLandmarks, prior=None) -> WrapResult:
+        """Register the base head onto a scan given in the base frame (mm). ``prior``: the
+        ``(prior_vertices, prior)`` of an earlier ``WrapResult`` on the same scan and landmarks by a
+        Wrapper with the same ``prior_key()`` (a benchmark comparing NICP settings), reused instead
+        of fitted again."""
         if not hasattr(self, "params_"):
             raise RuntimeError("Wrapper is not fitted: call Wrapper(...).fit() before wrap()")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         p = self.params_
         with_ears = lms.ears_base is not None and len(lms.ears_base) == self.base_.ear_landmarks.size
         targets = np.r_[lms.base68, lms.ears_base] if with_ears else lms.base68
@@ -228,7 +262,9 @@ class Wrapper:
         idx, _ = self.landmark_index(with_ears)
         init, coef = None, {}
         surface = ScanSurface(vertices, faces, p["boundary_rings"])
-        if p["prior_modes"] > 0:
+        if prior is not None:
+            init, coef = prior
+        elif p["prior_modes"] > 0:
             _, scale = self.landmark_index(with_ears)
             init, coef = fit_shape_prior(self.base_, surface, targets, n_modes=p["prior_modes"],
                                          iterations=p["prior_iterations"], landmark_confidence=conf * scale,
@@ -240,7 +276,7 @@ class Wrapper:
                                          expression_prior=p["prior_expression_prior"],
                                          expression_l1=p["prior_expression_l1"],
                                          landmark_index=idx, max_distance_mm=p["max_distance_mm"][0])
-        t_prior = time.perf_counter() - t0
+        t_prior, c_prior = time.perf_counter() - t0, time.process_time() - c0
         res = self.nicp(with_ears).register(vertices, faces, targets, conf, init_vertices=init, surface=surface)
         if p["relax_iterations"] > 0:
             from .relax import tangential_relax
@@ -254,7 +290,7 @@ class Wrapper:
         d = res.distance
         lm_err = np.linalg.norm(res.vertices[idx] - targets, axis=1)
         metrics = {
-            "seconds_prior": round(t_prior, 3), "seconds_nicp": round(res.seconds - res.setup_seconds, 3),
+            "seconds_prior": round(t_prior, 3), "cpu_seconds_prior": round(c_prior, 3), "seconds_nicp": round(res.seconds - res.setup_seconds, 3),
             "seconds_factorize": round(res.setup_seconds, 3),
             "matched_fraction": float(res.valid.mean()),
             "matched_fraction_face": float(res.valid[self.face_core_].mean()),
@@ -278,4 +314,4 @@ class Wrapper:
             raise StageError(f"wrap matched only {100 * metrics['matched_fraction_face']:.0f}% of the template's face "
                              f"({100 * metrics['matched_fraction']:.0f}% of all of it) to the scan "
                              "(landmarks or alignment wrong?)")
-        return WrapResult(res.vertices, d, res.valid, coef, metrics)
+        return WrapResult(res.vertices, d, res.valid, coef, metrics, init)
