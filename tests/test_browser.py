@@ -212,6 +212,34 @@ def test_global_and_correlated_edit(browser, demo_build):
     assert np.corrcoef(asked, moved)[0, 1] > 0.5, pairs
 
 
+def test_glb_slider_followers_equal_python_edit_directions(browser, demo_build):
+    """The page's GLB slider (the model GLB's linear measurement target, local mode) moves every
+    measurement, the edited one and its followers, by what Python's measure.api.edit_directions
+    predicts for that weight: m(mean + t d) - m(mean), d the direction, measured in Python."""
+    from pipeline.measure.api import bound_editor, edit_directions
+    from pipeline.model.model import load_model
+
+    ed = browser[0]["editor"]
+    m, lin = ed["measurement"], ed["linear_edit"]
+    binding = demo_build / "measure" / ed["group"] / "binding.npz"
+    assert binding.exists() and lin["ok"], lin          # the demo build binds both groups
+    assert lin["slider"] == f"{m['name']}@local" and list(ed["linear_sliders"]) == [lin["slider"]]
+    model = load_model(demo_build / "models" / ed["group"] / "model.npz")
+    d = edit_directions(model, binding, mode="local", correlate=False, names=[m["name"]])
+    ms = bound_editor(model, binding, mode="local")[1]
+    t = lin["weight"]
+    assert t == pytest.approx(MEASURE_DELTA, abs=1e-3)    # from the start head, the weight is the asked change
+    D = d["directions"][0].astype(float)
+    D[np.abs(D).max(axis=1) < 1e-3] = 0.0                # rows the GLB writes as zero (export.gltf delta_tol_mm)
+    pred = ms.evaluate(d["mean_head"] + t * D) - ms.evaluate(d["mean_head"])
+    js = np.array([ed["linear_values"][n] - ed["linear_start"][n] for n in ms.names])
+    err = np.abs(js - pred)
+    worst = ms.names[int(np.argmax(err))]
+    # measured 1.3e-7 (demo female group); float32 metre positions resolve ~6e-6 mm
+    assert err.max() < 1e-5, (worst, js[ms.index(worst)], pred[ms.index(worst)])
+    assert np.abs(pred).max() > 0.5 and (np.abs(pred) > 0.05).sum() >= 2   # followers do move
+
+
 # -- head GLBs in three.js ----------------------------------------------------------------------
 def test_head_glbs_load_in_threejs_with_their_morph_targets(browser, demo_build, served):
     from pipeline.editor.build import read_glb_mesh

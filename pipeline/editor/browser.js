@@ -138,6 +138,17 @@ async function editorChecks(context, spec, screens) {
       out[name.replace('.', '_')] = p;
     }
   }
+  if (pick) {   // the same change through the model GLB's linear slider (local mode): the followers
+    await page.click('#reset');
+    await page.check('#linear');
+    out.linear_start = await E(() => window.SCAN3DMM_EDITOR.values);
+    await page.locator('#mv-' + pick.name).fill(out.target.toFixed(4));
+    await page.locator('#mv-' + pick.name).dispatchEvent('change');
+    out.linear_edit = await E(() => window.SCAN3DMM_EDITOR.lastEdit);
+    out.linear_values = await E(() => window.SCAN3DMM_EDITOR.values);
+    out.linear_sliders = await E(() => window.SCAN3DMM_EDITOR.sliderWeights());
+    await page.uncheck('#linear');
+  }
   if (pick) {   // the same edit in global mode with correlation propagation (when the binding has it)
     await page.click('#reset');
     await page.check('input[name=mode][value=global]');

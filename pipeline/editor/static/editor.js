@@ -17,6 +17,11 @@
 // so the asked value is met exactly on the head the page shows and downloads.
 // Hand-written because three.js has no linear algebra beyond 4x4 (the systems are tiny: one row
 // per constraint).
+// "GLB sliders" (checkbox #linear): a measurement slider instead sets the weight t of the model
+// GLB's own measurement morph target <name>@<mode> (pipeline/export/model_glb.py: Python's
+// measure.api.edit_directions, the linear edit per unit), x = x0 + sum w_k d_k + sum t_j s_j, as
+// a game engine blends it; t is the slider's value minus the measurement without that target, and
+// the other measurements (the followers) update live from the same head.
 (function () {
   'use strict';
   const THREE = window.THREE;
@@ -92,6 +97,16 @@
     return out;
   }
 
+  function measurementTargets(mesh, names) {   // the GLB's measurement sliders <name>@<mode>
+    const meta = (mesh.userData && mesh.userData.targets) || [];
+    const out = [];
+    names.forEach((n, i) => {
+      const m = meta[i];
+      if (m && m.kind === 'measurement') out.push({ name: n, index: i, measurement: m.measurement, mode: n.split('@')[1] });
+    });
+    return out;
+  }
+
   function buildGroup(name, data, gltf) {
     let src = null;
     gltf.scene.traverse((o) => { if (!src && o.isMesh) src = o; });
@@ -103,11 +118,14 @@
       Object.keys(src.morphTargetDictionary || {}).sort((a, b) => src.morphTargetDictionary[a] - src.morphTargetDictionary[b]);
     const morph = (g.morphAttributes && g.morphAttributes.position) || [];
     const eig = eigenTargets(src, names).filter((t) => t.index < morph.length);
-    const D = eig.map((t) => {   // deltas (GLTFLoader keeps glTF's relative targets)
+    const delta = (t) => {   // deltas (GLTFLoader keeps glTF's relative targets)
       const a = morph[t.index].array;
       if (g.morphTargetsRelative) return Float32Array.from(a);
       const d = new Float32Array(a.length); for (let i = 0; i < a.length; i++) d[i] = a[i] - x0[i]; return d;
-    });
+    };
+    const D = eig.map(delta);
+    const lin = measurementTargets(src, names).filter((t) => t.index < morph.length);
+    const LD = lin.map(delta);
     const geom = new THREE.BufferGeometry();
     geom.setAttribute('position', new THREE.BufferAttribute(Float32Array.from(x0), 3));
     if (g.attributes.uv) geom.setAttribute('uv', g.attributes.uv.clone());
@@ -119,9 +137,9 @@
     const mesh = new THREE.Mesh(geom, skin);
     mesh.name = 'head';
     const meas = data.measurements;
-    const P = prepareMeasurements(meas, x0, D);
-    return { name, data, src, mesh, n, x0, D, eig, skinColor: skin.color.clone(), w: new Float64Array(eig.length), meas, P,
-             hold: null, holdFor: null, targets: {} };
+    const P = prepareMeasurements(meas, x0, D.concat(LD));
+    return { name, data, src, mesh, n, x0, D, eig, lin, LD, t: new Float64Array(lin.length), skinColor: skin.color.clone(),
+             w: new Float64Array(eig.length), meas, P, hold: null, holdFor: null, targets: {} };
   }
 
   // ---- measurements (mm), same formulas as pipeline/measure/definitions.py ----------------------
@@ -143,9 +161,10 @@
     list.forEach((m) => { m.ofIdx = (m.of || []).map((o) => byName[o]); });
     return { pnames, p0, dp, list, byName };
   }
-  function pointsAt(w) {
+  function pointsAt(w) {   // landmark points of the head with eigenvector weights w and the GLB sliders' S.t
     const p = Float64Array.from(S.P.p0);
     for (let k = 0; k < w.length; k++) if (w[k] !== 0) { const d = S.P.dp[k]; for (let i = 0; i < p.length; i++) p[i] += w[k] * d[i]; }
+    for (let k = 0; k < S.t.length; k++) if (S.t[k] !== 0) { const d = S.P.dp[S.eig.length + k]; for (let i = 0; i < p.length; i++) p[i] += S.t[k] * d[i]; }
     return p;
   }
   function evaluate(p) {
@@ -265,6 +284,18 @@
              propagated: prop.map((k) => L[k].name) };
   }
 
+  // GLB slider of measurement j (header): its target's weight t = v - m_j(head without it).
+  function linearSlider(j, v) {
+    const L = S.P.list;
+    const mode = document.querySelector('input[name=mode]:checked').value + ($('correlate').checked ? '+corr' : '');
+    const k = S.lin.findIndex((t) => t.measurement === L[j].name && t.mode === mode);
+    if (k < 0) return { ok: false, linear: true, reason: 'the model GLB has no slider ' + L[j].name + '@' + mode };
+    S.t[k] = 0;
+    const t = v - measure(S.w)[j];
+    S.t[k] = t;
+    return { ok: true, linear: true, slider: S.lin[k].name, weight: t, achieved: measure(S.w)[j], cols: 0, held: 0, iterations: 0 };
+  }
+
   // ---- geometry update ---------------------------------------------------------------------------
   const STOPS = [[0.267, 0.005, 0.329], [0.229, 0.322, 0.546], [0.128, 0.567, 0.551], [0.369, 0.789, 0.383], [0.993, 0.906, 0.144]];
   function viridis(t) {
@@ -276,6 +307,7 @@
   function currentPositions() {
     const x = Float32Array.from(S.x0);
     S.w.forEach((wk, k) => { if (wk !== 0) { const d = S.D[k]; for (let i = 0; i < x.length; i++) x[i] += wk * d[i]; } });
+    S.t.forEach((tk, k) => { if (tk !== 0) { const d = S.LD[k]; for (let i = 0; i < x.length; i++) x[i] += tk * d[i]; } });
     return x;
   }
   function update() {
@@ -356,9 +388,10 @@
       ms.appendChild(row);
       const go = (v) => {
         S.editing = j;
-        const r = editMeasurement(j, Number(v));
+        const r = $('linear').checked ? linearSlider(j, Number(v)) : editMeasurement(j, Number(v));
         E.lastEdit = { name: m.name, target: Number(v), ...r };
-        setStatus(r.ok ? m.name + ' = ' + fmt(r.achieved, 3) + ' ' + m.unit + ' (' + r.cols + ' eigenvectors, ' + r.held + ' held, ' + r.iterations + ' steps)'
+        setStatus(r.ok && r.linear ? m.name + ' = ' + fmt(r.achieved, 3) + ' ' + m.unit + ' (GLB slider ' + r.slider + ' at ' + fmt(r.weight, 3) + ')'
+          : r.ok ? m.name + ' = ' + fmt(r.achieved, 3) + ' ' + m.unit + ' (' + r.cols + ' eigenvectors, ' + r.held + ' held, ' + r.iterations + ' steps)'
           : m.name + ': ' + (r.reason || ('reached ' + fmt(r.achieved, 3) + ' of ' + fmt(Number(v), 3))));
         update(); S.editing = null;
         $('mv-' + m.name).value = Number(v).toFixed(3);
@@ -381,7 +414,7 @@
     const mat = S.src.material && S.src.material.clone ? S.src.material.clone() : new THREE.MeshStandardMaterial();
     const mesh = new THREE.Mesh(g, mat); mesh.name = 'head';
     mesh.userData = { scan3dmm: { group: S.name, units: scaleToMm ? 'millimetres' : 'metres',
-      weights: Object.fromEntries(S.eig.map((t, k) => [t.name, S.w[k]])), measurements: E.values } };
+      weights: Object.fromEntries(S.eig.map((t, k) => [t.name, S.w[k]])), sliders: E.sliderWeights(), measurements: E.values } };
     return mesh;
   }
   function save(blob, name) {
@@ -437,12 +470,13 @@
   E.measurementInfo = () => S.P.list.map((m, j) => ({ name: m.name, type: m.type, unit: m.unit, selected: !!m.selected,
     parts: m.parts || [], start: S.start[j], spread: spreadOf(j), localColumns: partColumns(m.parts || []).length }));
   E.weights = () => Object.fromEntries(S.eig.map((t, k) => [t.name, S.w[k]]));
+  E.sliderWeights = () => Object.fromEntries(S.lin.map((t, k) => [t.name, S.t[k]]).filter(([, v]) => v !== 0));
 
   // ---- wiring ----------------------------------------------------------------------------------
   const sel = $('group');
   Object.keys(window.SCAN3DMM_GROUPS).forEach((g) => { const o = document.createElement('option'); o.value = g; o.textContent = g; sel.appendChild(o); });
   sel.addEventListener('change', () => selectGroup(sel.value).catch(fail));
-  $('reset').addEventListener('click', () => { S.w.fill(0); S.hold = null; update(); });
+  $('reset').addEventListener('click', () => { S.w.fill(0); S.t.fill(0); S.hold = null; update(); });
   $('dl-glb').addEventListener('click', () => downloadGLB().catch(fail));
   $('dl-obj').addEventListener('click', downloadOBJ);
   function syncCorrelate() {
