@@ -82,19 +82,45 @@ def slope_mismatch(ed, ms, starts: np.ndarray, names: list[str]) -> dict:
     ||B_j - J_j|| / ||J_j||, median |B_j| / |J_j| (shrinkage) and median cosine."""
     sp = ed.space
     W = np.clip(sp.coefficients(starts), -3, 3)
-    rel, ratio, cos = [], [], []
+    rel, ratio, cos, free = [], [], [], []
     for w in W:
         Jm = ed.jacobian_at(ms.points(sp.generate(w)))
         for n in names:
             j = ms.index(n)
             c = ed.plan({j: 1.0})["cols"]
+            free.append(len(c))
             Jj, Bj = Jm[j, c], ed.binding.coef_[j, c]
             nj = max(float(np.linalg.norm(Jj)), 1e-12)
             rel.append(np.linalg.norm(Bj - Jj) / nj)
             ratio.append(np.linalg.norm(Bj) / nj)
             cos.append(float(Bj @ Jj) / max(float(np.linalg.norm(Bj)) * nj, 1e-12))
     return {"relative_difference": float(np.median(rel)), "norm_ratio": float(np.median(ratio)),
-            "cosine": float(np.median(cos))}
+            "cosine": float(np.median(cos)), "free_columns": float(np.median(free))}
+
+
+def paired(rows: dict, ref: str = "ours local") -> dict:
+    """Edit by edit (the same edits for every method): the share of edits where ``ref`` is lower
+    than each other method (ties count half) in error after one step, achieved error, held drift
+    and, over the edits of eye/nose/mouth/ear measurements, outside movement."""
+    a = rows[ref]
+    out = {}
+    for k, b in rows.items():
+        if k == ref:
+            continue
+        sh = {}
+        for key in ("error_step1", "error", "drift_held_std", "outside_mm"):
+            pairs = [(x[key], y[key]) for x, y in zip(a, b) if key != "outside_mm" or not x["mask_edit"]]
+            x, y = np.array(pairs, float).T if pairs else (np.zeros(0), np.zeros(0))
+            sh[key] = float(((x < y) + 0.5 * (x == y)).mean()) if len(x) else float("nan")
+        out[k] = sh
+    return out
+
+
+def paired_text(p: dict, ref: str = "ours local") -> str:
+    return (f"Edit by edit, share of the edits where {ref} is lower (error after 1 step / achieved error / held drift / "
+            "outside movement of small-part edits): " + "; ".join(
+                f"vs {k} {100 * v['error_step1']:.0f} / {100 * v['error']:.0f} / {100 * v['drift_held_std']:.0f} / "
+                f"{100 * v['outside_mm']:.0f} %" for k, v in p.items()) + ".")
 
 
 def dev_diagnosis(base, parts, ms, n, n_val, n_edits: int) -> dict:
@@ -113,8 +139,15 @@ def dev_diagnosis(base, parts, ms, n, n_val, n_edits: int) -> dict:
     rows = random_edits(eds, ms, heads[is_val], hold, parts, base.face_mask, n_edits=n_edits, seed=DEV_SEED)
     summary = {k: summarise(v) for k, v in rows.items()}
     slopes = {k: slope_mismatch(e, ms, heads[is_val], hold) for k, e in eds.items() if not k.endswith("first")}
+    worst = {}
+    for name in {r["measurement"] for r in rows["ours local"]}:   # where the first step's error comes from
+        idx = [i for i, r in enumerate(rows["ours local"]) if r["measurement"] == name]
+        worst[name] = {k: float(np.median([rows[k][i]["error_step1"] for i in idx])) for k in ("ours local", "global PCA")}
+        worst[name]["edits"] = len(idx)
     log.info("dev diagnosis: %s", {k: (v["median_error_step1"], slopes.get(k)) for k, v in summary.items()})
-    return {"edits": n_edits, "summary": summary, "slopes": slopes, "cpu_seconds": time.process_time() - t}
+    return {"edits": n_edits, "summary": summary, "slopes": slopes, "paired": paired(rows),
+            "step1_by_measurement": dict(sorted(worst.items(), key=lambda kv: -kv[1]["ours local"])),
+            "cpu_seconds": time.process_time() - t}
 
 
 def run_group(gname, sampler, seed, base, parts, ms, n, n_val, n_edits, settings: dict) -> tuple[dict, dict]:
@@ -197,18 +230,30 @@ def markdown(res: dict) -> str:
         L += ["", f"**What this says.** The learned binding is where ours lost before (binding step {o['median_binding_error']:.2f} "
                   f"vs global PCA {g['median_binding_error']:.2f}): its slopes are {sl['ours local']['relative_difference']:.0%} "
                   f"away from the exact Jacobian of our blended head (norm ratio {sl['ours local']['norm_ratio']:.2f}, cosine "
-                  f"{sl['ours local']['cosine']:.2f}), global PCA's {sl['global PCA']['relative_difference']:.0%} (with all its "
-                  f"components it reproduces the training heads, so regressing near-linear measurements on them recovers the "
-                  f"gradient; our part coefficients describe per-part-aligned shapes and do not carry where the blend puts the "
-                  f"part, and the ridge shrinks what it cannot explain). With the exact Jacobian from the start that "
+                  f"{sl['ours local']['cosine']:.2f}), global PCA's {sl['global PCA']['relative_difference']:.0%} "
+                  f"(cosine {sl['global PCA']['cosine']:.3f}): with all its components global PCA reproduces the training "
+                  f"heads, so a near-linear measurement is a linear function of its coefficients and the regression recovers "
+                  f"the gradient; a measured head is not a function of one part's few coefficients (truncated part model, "
+                  f"per-part-aligned shapes, placement by the blend), so the regression's slopes point where the rest of the "
+                  f"head co-varies with them, not where the part's coefficients move the blended head (the norms are close, "
+                  f"the directions are not). With the exact Jacobian from the start that "
                   f"handicap is gone: after one step ours local leaves {o['median_error_step1']:.4f}, global PCA "
                   f"{g['median_error_step1']:.4f} (lowest after one step: {best1}); after 3 steps every method is at the "
                   f"solver's stop ({o['median_error_step3']:.1e} vs {g['median_error_step3']:.1e}), so the achieved error "
                   f"cannot rank the models; what differs is the rest: off-part movement "
                   f"{100 * o['median_outside_over_inside_small_parts']:.1f} % vs {100 * g['median_outside_over_inside_small_parts']:.0f} % "
-                  f"(small-part edits) and held drift {o['median_drift_held_std']:.3f} vs {g['median_drift_held_std']:.3f} std. "
+                  f"(small-part edits) and held drift {o['median_drift_held_std']:.3f} vs {g['median_drift_held_std']:.3f} std "
+                  f"(a local edit has {sl['ours local'].get('free_columns', float('nan')):.0f} coefficients to meet the request "
+                  f"and hold the selected measurements of its part, global PCA {sl['global PCA'].get('free_columns', float('nan')):.0f}). "
                   + (f"The previous solver (binding step first) needed {ob['mean_steps']:.2f} steps on average for "
                      f"{ob['median_error']:.1e}; the Jacobian start {o['mean_steps']:.2f}." if ob else ""), ""]
+        if dd.get("paired"):
+            L += [paired_text({k: v for k, v in dd["paired"].items() if not k.endswith("first")}), ""]
+        if dd.get("step1_by_measurement"):
+            top = list(dd["step1_by_measurement"].items())[:5]
+            L += ["The first step's error is mostly the curvature of a few measurements (arcs, angles, an index), about "
+                  "equal for ours and global PCA; largest medians after one step (ours local / global PCA, edits): " + "; ".join(
+                      f"{k} {v['ours local']:.3f} / {v['global PCA']:.3f} ({v['edits']})" for k, v in top) + ".", ""]
     elif dd:
         L += [f"## Off-part movement and error, diagnosed on DEV_SEED {DEV_SEED} (previous session)", "", dd["text"], ""]
     L += ["## Selection variants (DEV_SEED part-mixed group, held-out heads, face D_GE mm, median over heads)", "",
@@ -251,6 +296,8 @@ def markdown(res: dict) -> str:
                       f"{100 * s['median_outside_over_inside_small_parts']:.2f} % ({s['edits_small_parts']}) | "
                       f"{100 * s['median_outside_over_inside_mask']:.0f} % / {100 * s['median_outside_shape_over_inside_mask']:.1f} % | "
                       f"{s['median_seconds']:.3f} | {s['p95_seconds']:.3f} |")
+        if r.get("paired"):
+            L += ["", paired_text(r["paired"])]
         t, q = r["timing"], r["ratios"]
         L += ["", f"Time per edit, same process: ours local {r['summary']['ours local']['median_seconds']:.3f} s median "
                   f"(p95 {r['summary']['ours local']['p95_seconds']:.3f}), global PCA {t['global_pca_median_s']:.3f} s "
@@ -286,13 +333,17 @@ def main() -> int:
         parts_ = [json.loads((OUT / f"measure.{g.replace(' ', '_')}.json").read_text()) for g in GROUPS]
         res = parts_[0]
         prev = json.loads((OUT / "measure.json").read_text()) if (OUT / "measure.json").exists() else {}
-        if prev.get("dev_diagnosis") and not res.get("dev_diagnosis"):    # the DEV_SEED diagnosis stays
+        if prev.get("dev_diagnosis"):      # the DEV_SEED diagnosis of measure.json stays
             res["dev_diagnosis"] = prev["dev_diagnosis"]
         for q in parts_[1:]:
             res["groups"].update(q["groups"])
             res["loadavg_1min"] += q["loadavg_1min"]
-            res["wall_seconds"] = max(res["wall_seconds"], q["wall_seconds"])
+            res["wall_seconds"] += q["wall_seconds"]      # the groups run one after the other
             res["cpu_seconds"] += q["cpu_seconds"]
+        for g in res["groups"]:             # paired comparisons from the per-edit rows, when kept
+            rp = Path(f"{args.rows}.{g.replace(' ', '_')}.json") if args.rows else None
+            if rp is not None and rp.exists():
+                res["groups"][g]["paired"] = paired(json.loads(rp.read_text()))
         write_json(OUT / "measure.json", res)
         args.markdown_only = True
     if args.markdown_only:

@@ -336,7 +336,8 @@ def _edit(args, st) -> None:
     write_json(out / "edit.json", {"targets": targets, "before": dict(zip(ms.names, res.before.tolist())),
                                    "after": dict(zip(ms.names, res.after.tolist())), "weights": res.weights.tolist(),
                                    "parts_moved": list(res.parts), "mode": args.mode, "correlate": args.correlate,
-                                   "propagated": res.propagated, "method": args.method, **met})
+                                   "propagated": res.propagated, "method": args.method,
+                                   "step_errors": res.step_errors, **met})
     write_bytes(out / "edit.png", encode_png(edit_picture(res, model.faces)))
     write_edit_report(out / "report.html", ms, res, met, selected, model.faces)
     st.outputs = {"mesh": "edited.ply", "start": "start.ply", "edit": "edit.json", "picture": "edit.png",
