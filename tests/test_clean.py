@@ -153,7 +153,9 @@ def test_textured_scan_keeps_texture(tmp_path):
 
 
 def test_dense_scan_cleans_like_its_normal_size(cleaned, demo_dir, tmp_path):
-    """A demo scan densified to 0.6M vertices (above the 500k working-copy threshold) (conforming midpoint subdivision + sensor noise,
+    """A demo scan densified to 0.3M vertices (10x the demo's; edges ~0.3 mm, so the hole size is
+    measured at the 1 mm scale, not along the raw edges), above a working-copy threshold of 150k
+    (500k by default: the same code, half the cost of a 0.6M probe) (conforming midpoint subdivision + sensor noise,
     ``scripts/bench_scale.py``: its junk, holes, fins and duplicate vertices keep their size in mm)
     cleans to the same quality as the normal-size scan: every defect class 0, no more components
     or open holes than the normal-size clean keeps, the neck opening the same length."""
@@ -166,14 +168,14 @@ def test_dense_scan_cleans_like_its_normal_size(cleaned, demo_dir, tmp_path):
     st0, _ = cleaned["s000"]
     raw = load_mesh(demo_dir / "scans" / "s000" / "scan.obj")
     V = np.asarray(raw.vertices) * st0.metrics["to_mm"]
-    V, F, C = bench.densify(V, raw.faces, np.asarray(raw.visual.vertex_colors), 600_000, 0.05,
+    V, F, C = bench.densify(V, raw.faces, np.asarray(raw.visual.vertex_colors), 300_000, 0.05,
                             np.random.default_rng(3))
     big = tmp_path / "big.ply"
     trimesh.Trimesh(V, F, vertex_colors=C, process=False).export(big)
-    st = clean_one(str(big), str(tmp_path / "out"), CleanParams())
+    st = clean_one(str(big), str(tmp_path / "out"), CleanParams(), working_max_vertices=150_000)
     assert st.ok, st.reason
     normal, after, before = st0.metrics["qa_after"], st.metrics["qa_after"], st.metrics["qa_before"]
-    assert st.metrics["n_vertices_raw"] >= 600_000 and st.metrics["unit"] == "mm"
+    assert st.metrics["n_vertices_raw"] >= 300_000 and st.metrics["unit"] == "mm"
     # the densified scan had the defects to remove...
     assert before["floating_components"] >= st0.metrics["qa_before"]["floating_components"] - 1
     assert before["small_holes"] > 0 and before["duplicate_vertices"] > 0 and before["non_manifold_edges"] > 0
@@ -184,9 +186,9 @@ def test_dense_scan_cleans_like_its_normal_size(cleaned, demo_dir, tmp_path):
     assert after["holes"] <= normal["holes"]
     assert after["largest_boundary_mm"] == pytest.approx(normal["largest_boundary_mm"], rel=0.05)
     assert st.metrics["n_vertices"] > 0.95 * st.metrics["n_vertices_raw"]  # full resolution kept
-    # above 500k vertices the later stages get a working copy with the clean mesh's topology
+    # above the threshold the later stages get a working copy with the clean mesh's topology
     wc = st.metrics["working_copy"]
-    assert st.outputs["working"] == "working.ply" and 400_000 <= wc["n_vertices"] <= 510_000
+    assert st.outputs["working"] == "working.ply" and 120_000 <= wc["n_vertices"] <= 151_000
     work = load_mesh(tmp_path / "out" / "working.ply")
     q = count_defects(work.vertices, work.faces, max_hole_mm=60.0)
     for k in ("non_manifold_edges", "non_manifold_vertices", "duplicate_faces", "floating_components",
