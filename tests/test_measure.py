@@ -13,6 +13,7 @@ from pipeline.measure.binding import MeasurementBinding
 from pipeline.measure.build import bind_measurements, load_binding
 from pipeline.measure.definitions import MeasurementSet, load_measurements, to_base_frame
 from pipeline.measure.edit import FaceEditor, edit_metrics, parse_edit
+from pipeline.measure.report import BENCH_DIR
 from pipeline.measure.subspace import GlobalPCASubspace, PartSubspace
 from pipeline.geometry.rigid import apply, random_rigid
 from pipeline.model.build import BuildParams, build_model
@@ -295,6 +296,10 @@ def test_cli_bind_edit_measure(tmp_path, base, data, ms):
     assert st["ok"] and st["metrics"]["n_val"] == N_VAL and st["metrics"]["demo_edits_within_0.1"] == 1
     html = (out / "report.html").read_text()
     assert "plotly" in html[:3_000_000] and "Table 4.3" in html and "Gallery: global edits" in html
+    # the benchmark's 1,000-edit comparison (reports/bench/measure.json + its plots) is in the group report
+    bench = json.loads((BENCH_DIR / "measure.json").read_text())
+    assert "random edits per method (scripts/bench_measure.py)" in html and bench["edits"] >= 1000
+    assert all(f"group &#x27;{g}&#x27;" in html or f"group '{g}'" in html for g in bench["groups"])
     re_ = st["metrics"]["random_edits"]
     assert set(re_) == {"ours local", "ours local + correlation", "ours global", "ours global + correlation",
                         "global PCA"} and all(v["edits"] == 6 for v in re_.values())
@@ -306,6 +311,7 @@ def test_cli_bind_edit_measure(tmp_path, base, data, ms):
                  "--set", "nose_width=-1", "--head", statuses[0], "--out", str(eo), "-q"]) == 0
     e = json.loads((eo / "edit.json").read_text())
     assert abs(e["achieved"]["mouth_width"] - 3.0) < 0.1 and abs(e["achieved"]["nose_width"] + 1.0) < 0.1
+    assert 2 <= len(e["step_errors"]) <= 4 and e["step_errors"][-1] < 1e-3     # <= 3 Gauss-Newton steps
     eg = tmp_path / "edit_global"
     assert main(["edit-face", str(mp), "--binding", str(out / "binding.npz"), "--set", "nose_width=+2mm", "--mode",
                  "global", "--correlate", "--out", str(eg), "-q"]) == 0
