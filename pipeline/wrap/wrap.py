@@ -53,16 +53,18 @@ NICP_CACHE_SIZE = 4
 # -> 0.60; ICT + bumps 0.75 -> 0.73; in-span ICT heads pay 0.18 -> 0.22 mm (p95 0.43 -> 0.59: a
 # softer last level lets vertices slide along the surface). Landmarks only at the coarse level:
 # the finer levels follow the dense term alone.
+# Scan->template correspondences (``backward_weight``) are an option, off: chosen on the dev seed
+# (1201, GT landmarks, mu 0 / 0.5 / 1 / 2 at alpha 1, 0.3: ICT expression head face mean 0.217 /
+# 0.213 / 0.211 / 0.210 mm, neutral 0.217 -> 0.211, + bumps 0.676 -> 0.676 and 0.952 -> 0.952),
+# on the report seed (1202) mu 2 gains ~0.005 mm in the ICT face means but loses in p95 (ICT
+# neutral 0.538 -> 0.558, expression 0.604 -> 0.618), in the wrapped landmark vertices (0.28 ->
+# 0.37 mm: the point-to-point pull of the scan samples slides vertices) and on Surrey heads
+# (0.078 -> 0.083), for +1 s CPU a scan (reports/bench/wrap.md).
 PRIOR_SCHEDULE = {
     "stiffness": [10.0, 3.0, 1.0, 0.3],
     "landmark_weight": [3.0, 0.0, 0.0, 0.0],
     "max_distance_mm": [10.0, 5.0, 3.0, 3.0],
     "max_iter": 5,
-    # Scan->template correspondences at the two fine levels (issue 12 round 6, dev seed 1201, GT
-    # landmarks, mu 0 / 0.5 / 1 / 2 at alpha 1, 0.3): ICT expression head face mean 0.217 / 0.213 /
-    # 0.211 / 0.210 mm (p95 0.592 -> 0.569, scan p95 0.189 -> 0.161), neutral + bumps 0.676 ->
-    # 0.676 (normal part 0.141 -> 0.140; the tangential sliding stays); +0.5 s CPU a scan.
-    "backward_weight": [0.0, 0.0, 2.0, 2.0],
 }
 
 # NICP alone (no shape prior, for heads outside the ICT span): a longer coarse-to-fine schedule
