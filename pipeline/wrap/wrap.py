@@ -56,10 +56,11 @@ NICP_CACHE_SIZE = 4
 # Scan->template correspondences (``backward_weight``) are an option, off: chosen on the dev seed
 # (1201, GT landmarks, mu 0 / 0.5 / 1 / 2 at alpha 1, 0.3: ICT expression head face mean 0.217 /
 # 0.213 / 0.211 / 0.210 mm, neutral 0.217 -> 0.211, + bumps 0.676 -> 0.676 and 0.952 -> 0.952),
-# on the report seed (1202) mu 2 gains ~0.005 mm in the ICT face means but loses in p95 (ICT
-# neutral 0.538 -> 0.558, expression 0.604 -> 0.618), in the wrapped landmark vertices (0.28 ->
-# 0.37 mm: the point-to-point pull of the scan samples slides vertices) and on Surrey heads
-# (0.078 -> 0.083), for +1 s CPU a scan (reports/bench/wrap.md).
+# on the report seed (1202, 3 heads a set) mu 2 gains 0.003-0.005 mm in the ICT face means but
+# loses in p95 (ICT neutral 0.484 -> 0.491, expression 0.541 -> 0.561), in the wrapped landmark
+# vertices (0.24 -> 0.30 mm: the point-to-point pull of the scan samples slides vertices) and on
+# Surrey heads (0.086 -> 0.092), for +1.1-1.4 s CPU a scan; it halves the scan-to-wrap p95 on
+# MeshMonk (0.487 -> 0.243) and leaves the bump rows (0.829 -> 0.825) (reports/bench/wrap.md).
 PRIOR_SCHEDULE = {
     "stiffness": [10.0, 3.0, 1.0, 0.3],
     "landmark_weight": [3.0, 0.0, 0.0, 0.0],
