@@ -13,7 +13,8 @@ Each stage runs as the workflow runs it: one ``scan3dmm`` subprocess per stage; 
 (before the scale work) is run side by side at the sizes where it finishes in reasonable time,
 from a git worktree of ``--baseline-rev`` (``scan3dmm clean`` of that revision).
 
-    python scripts/bench_scale.py --sizes 0.1 0.5 1 2 5 --baseline-max 1 --out reports/bench/scale
+    python scripts/bench_scale.py --sizes 5 0.1 0.5 1 2 --chain-sizes 5 --baseline-sizes 0.1 0.5 1 2 \\
+        --landed-json <earlier scale.json> --nice 19 --out reports/bench/scale
 """
 from __future__ import annotations
 
@@ -274,8 +275,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=float, nargs="+", default=[0.1, 0.5, 1, 2, 5], help="M vertices")
     ap.add_argument("--stages", nargs="+", default=["clean", "landmarks", "wrap", "texture"])
-    ap.add_argument("--baseline-rev", default="cad767a",
-                    help="the landed revision to compare against (default: the clean with pymeshlab's repair filters)")
+    ap.add_argument("--baseline-rev", default="7ae3f19",
+                    help="the landed revision to compare against (default: session 7's array repair; cad767a: the "
+                         "clean with pymeshlab's repair filters)")
     ap.add_argument("--baseline-sizes", type=float, nargs="*", default=[0.1, 0.5, 1, 2, 5],
                     help="sizes (M) at which the landed chain runs too, back to back with the new one")
     ap.add_argument("--baseline-stages", nargs="+", default=["clean"],
@@ -515,39 +517,36 @@ def table(result) -> str:
     return "\n".join(lines) + "\n"
 
 
-PROFILE_NOTES = """## What changed in clean, and why
+PROFILE_NOTES = """## What changed in clean, and why (session 8)
 
-* **Before** (the landed clean, `cad767a`; cProfile at 5 M of the same repair code: 238 s CPU, 4.9 GB):
-  pymeshlab's element repair filters 23 % (11 calls), `count_defects` before + after 26 %, `edge_topology`
-  in the repair loop 13 %, pymeshlab hole closing 8 %, face areas 12 %; the peak was the VCG mesh plus the
-  numpy arrays the checks ran on plus trimesh's copy (three copies of the mesh).
-* **Now** (`pipeline/clean/steps.py`): every repair step on the scan's own arrays, once, in one copy:
-  duplicate vertices by one lexicographic sort (+ `cKDTree.query_pairs` at 0.1 micrometre), bad and
-  duplicate faces by int64 keys, non-manifold edges and vertices by the edge sort `count_defects` uses,
-  components by `scipy.sparse.csgraph.connected_components`, small holes triangulated on their own loop
-  vertices, orientation by connected components of the orientation double cover. After the first pass only
-  the non-manifold and component steps run again (no vertex moves), and the edge topology of a step that
-  removed nothing is reused. pymeshlab is no longer used by clean (the working copy's decimation is
-  fast-simplification). `metrics.steps` of the clean record has each step's wall/CPU seconds and memory.
-* **5 M, first version of the array repair** (before the two reuse changes above; one `scan3dmm clean` under
-  `nice -n 19` at load 30-40, the lead's 40-scan build running): 236 s CPU (177 user + 59 sys), 4062 MB
-  peak, against the landed 262 s / 4829 MB; repair steps 100 s, `count_defects` before + after 56 s (31.8 +
-  24.2), unit detection 7 s, several-heads check 7 s, writing + working copy + thumbnail ~60 s; the process
-  high-water mark was 3644 MB by the end of `count_before` (trimesh's PLY read + the edge sort's arrays).
-  Same quality: 1 component, 3 holes, neck 853 mm, 0 defects (the landed clean: 1 component, 3 holes).
-* The clean output at normal size is no longer byte-identical to the landed one (hole triangulation and the
-  order of merged vertices differ). 3 demo scans (seed 0, s000-s002), landed -> new clean: components 1/1/1
-  and holes 3/5/5 both, neck 784.8/741.8/864.9 mm both, 0-6 faces fewer; landmark mean error to the ground
-  truth (the same landmark code on both) inner 51: 1.229 -> 1.161, 1.016 -> 0.987, 0.860 -> 0.855 mm;
-  jaw 17: 5.794 -> 5.281, 4.583 -> 4.578, 4.194 -> 4.159 mm; ears 12: 1.369 -> 1.357, 1.720 -> 1.718,
-  1.349 -> 1.345 mm.
-* **5 M, final code, at the quietest moment found** (load 4.2, the table above): 466 s wall, 250 s CPU,
-  4075 MB; steps: count_defects before + after 58 s, non-manifold removal 52 s (2 passes of the edge sort
-  each), hole closing 21 s, components 12 s, unit 7 s, heads 8 s, merge 7 s; the rest (~70 s) is writing the
-  PLY, the working copy (fast-simplification + its manifold clean-up) and the thumbnail.
-* **Target** (5 M clean -> texture <= 180 s wall, <= 4 GB): not met. clean alone is above it in CPU
-  (count_defects twice, the edge sort per repair pass) and its peak is at 4.08 GB. Next: count the 'before'
-  defects from the first repair pass's own sorts (one pass instead of two), read PLY without trimesh's copy.
+* **Landed** (`7ae3f19`, the array repair of session 7; earlier history: `cad767a` with pymeshlab's
+  filters, 262 s CPU / 4829 MB at 5 M): 250 s CPU / 4075 MB at 5 M; `count_defects` before + after 58 s,
+  the edge sort once or twice per repair pass (non-manifold 52 s over 3 passes), 59 s of system time.
+* **One edge sort per clean** (`repair.edge_arrays`): the faces' edges are sorted once, after the bad-face
+  step; `steps.ScanArrays` keeps `(ue, inv, count)` up to date through every later change (faces removed:
+  a gather + `np.bincount`; added by hole filling: `np.searchsorted` of the new edges in the sorted list;
+  flipped: the face's three edge ids reversed; vertices renumbered: a monotone map keeps the order), and the
+  derived counts (`topology_from`) are computed when a step asks. The non-manifold passes, components,
+  hole closing, orientation, the several-heads check and both defect counts share it.
+* **`qa_before` from the first repair pass** (`repair._repair_elements`): exact duplicate vertices from
+  `merge_vertices`' own sort, degenerate and duplicate faces from `remove_bad_faces` (judged on exact
+  duplicates as `count_defects` judges them), the rest (`topology_counts`) on the shared topology: no
+  second vertex sort, face sort or edge sort. **`qa_after`** (`_count_after`): the vertex and face checks
+  kept (a sort each), the rest from the final topology and the components the several-heads check found.
+* Vertex components from two edges per face (1 M: 2.70 -> 0.87 s CPU, same labels); the loop's sliver check
+  on the faces hole filling made only; unit detection on int32 faces; the working copy's manifold/pinhole
+  loop on `ScanArrays` (one sort instead of one per pass).
+* **Memory churn**: at 5 M the clean above took 127 s user + 104 s system time: glibc `mmap`s every large
+  temporary and returns it on `free`, so each new one faults in zeroed pages. `clean.cli.keep_freed_memory`
+  (`mallopt` M_MMAP_THRESHOLD 1 GB, M_TRIM_THRESHOLD 2 GB, in the `scan3dmm clean` process): 1 M probe
+  system time 6.6 -> 1.5 s, user the same, peak RSS 569 -> 556 MB.
+* **Same output**: 3 demo scans (seed 0, s000-s002): `clean.ply`, the 30k `working.ply` and every
+  `qa_before`/`qa_after` count byte-identical to the landed clean, so the landmark errors are unchanged.
+  At 5 M: 1 component, 3 holes, neck 853.4 mm, 0 defects, as landed.
+* Issue 16: `geometry.topology` has no edge topology; its `components(vertex_adjacency(F))` gives the
+  same labels as `repair.vertex_components` but at 2 M vertices 5.52 s / 499 MB traced against 1.09 s /
+  251 MB, and `boundary_loops` (a Python walk over every face) 15.2 s at 1 M against 2.8 s for
+  `repair.boundary_loop_stats`: clean keeps its own (one place each, in `clean/repair.py`).
 """
 
 

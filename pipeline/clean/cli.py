@@ -59,6 +59,7 @@ def clean_one(scan: str, out: str, params, record_failure: bool = False, scan_id
         name = "clean.obj" if textured else "clean.ply"
         full = mesh_of(mesh, colour)
         del mesh
+        release_freed_memory()
         save_mesh(full, out / name)
         for w in info["warnings"]:
             log.warning("%s: %s", st.scan, w)
@@ -69,7 +70,9 @@ def clean_one(scan: str, out: str, params, record_failure: bool = False, scan_id
         if limit and len(full.vertices) > limit:
             from .working import working_copy
 
+            release_freed_memory()
             shown, info["working_copy"] = working_copy(full, limit, params.max_hole_mm)
+            release_freed_memory()
             save_mesh(shown, out / info["working_copy"]["file"])
             st.outputs["working"] = info["working_copy"]["file"]
             log.info("%s: %d vertices: landmarks and wrap read a working copy of %d vertices (%s), the "
@@ -148,6 +151,20 @@ def keep_freed_memory() -> bool:
         return False
     M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3   # glibc malloc.h
     return bool(mallopt(M_MMAP_THRESHOLD, HEAP_MMAP_THRESHOLD)) and bool(mallopt(M_TRIM_THRESHOLD, HEAP_TRIM_THRESHOLD))
+
+
+def release_freed_memory() -> None:
+    """Give the heap's free pages back to the kernel (glibc ``malloc_trim(0)``) between the
+    phases of ``clean_one`` (repair, write, working copy): the memory ``keep_freed_memory`` keeps
+    for the repair's temporaries would otherwise stay resident under the decimation's own
+    allocations (5 M vertices: 6.7 GB peak RSS instead of 4.1 GB). A no-op without glibc."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _run(args) -> int:
