@@ -375,3 +375,36 @@ def test_off_part_metrics_split_small_part_and_mask_edits():
     assert s["median_outside_over_inside_small_parts"] == 0.0 and s["edits_small_parts"] == 3
     assert abs(s["median_outside_over_inside_mask"] - 0.7) < 1e-12
     assert abs(s["median_outside_shape_over_inside_mask"] - 0.1) < 1e-12 and s["median_binding_error_std"] == 0.1
+
+
+def test_correlated_edit_meets_its_request_first(bound, data, ms):
+    """Eq. 4.11 with the request first (lexicographic): the edit meets the prescribed value even
+    when many propagated targets pull against each other and the held measurements; the
+    propagated ones still move (most of the way to Cor * delta)."""
+    space, res = bound
+    heads, is_val, _ = data
+    hold = res.selection["selected"]
+    ed = FaceEditor(space, ms, res.binding, hold=hold, correlate=True)
+    old = FaceEditor(space, ms, res.binding, hold=hold, correlate=True, priority="weighted")
+    many = sorted(hold, key=lambda n: -len(ed.propagation({ms.index(n): 1.0})))[:3]
+    W = np.clip(space.coefficients(heads[is_val][:2]), -3, 3)
+    errs, errs_old, moved = [], [], []
+    for w0 in W:
+        V0 = space.generate(w0)
+        before = ms.evaluate(V0)
+        for n in many:
+            j = ms.index(n)
+            for z in (-1.5, 1.5):
+                t = {n: before[j] + z * ed.scale[j]}
+                r, ro = ed.edit(w0, t, V0), old.edit(w0, t, V0)
+                assert len(r.propagated) >= 3 and np.abs(r.weights).max() <= 3.0 + 1e-9
+                errs.append(abs(r.after[j] - t[n]))
+                errs_old.append(abs(ro.after[j] - t[n]))
+                for q, tq in r.propagated.items():
+                    k = ms.index(q)
+                    if abs(tq - before[k]) > 0.3 * ed.scale[k]:
+                        moved.append((r.after[k] - before[k]) / (tq - before[k]))
+    # measured: lexicographic max 2.3e-4, weighted (every step on all targets) max 0.24; moved median 1.00
+    assert max(errs) < 1e-3, errs
+    assert max(errs_old) > 10 * max(errs)        # the weighted steps overshoot on these edits
+    assert np.median(moved) > 0.7, moved

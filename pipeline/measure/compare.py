@@ -125,6 +125,8 @@ def random_edits(methods: dict, ms, starts: np.ndarray, names: list[str], parts,
                          "inside_mm": float(disp[inside].mean()) if inside.any() else 0.0,
                          "outside_mm": float(disp[outside].mean()) if outside.any() else 0.0,
                          "outside_shape_mm": float(shape.mean()) if outside.any() else 0.0,
+                         "propagated_std": float(np.median([abs(r.after[ms.index(q)] - tq) / ed.scale[ms.index(q)]
+                                                            for q, tq in r.propagated.items()])) if r.propagated else 0.0,
                          "mask_edit": "facial_mask" in own, "binding_error": r.binding_error,
                          "binding_error_std": r.binding_error / float(ed.scale[j]),
                          **{f"error_step{k}": se[k] for k in range(N_STEPS + 1)},

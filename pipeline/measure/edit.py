@@ -13,17 +13,35 @@ on the mode (section 4.4):
 Correlation propagation (``correlate``, eq. 4.11): an edit df_k of f_k also asks every other
 measurement f_j of the same unit with |Cor_jk| >= ``min_correlation`` (Pearson, training heads)
 to change by Cor_jk df_k (soft, weight ``propagate_weight``), and moves their parts too.
+The request comes first (``priority="lexicographic"``, default): the first Gauss-Newton step
+solves the whole problem below (eq. E) at the start head; every later step is a restoration
+step (eq. R) that goes back onto the request's manifold m_S(w) = t_S with the least change of
+the propagated and held measurements and of the coefficients, within the bounds:
+
+    (R)  min_dw  sum_{j in S} (rho (J_j dw - (t_j - m_j(w))) / s_j)^2 + sum_{j in P} (pi J_j dw / s_j)^2
+                 + sum_{j in H} (lambda J_j dw / s_j)^2 + ||dw||^2,   |w + dw| <= max_sigma
+
+so the propagated targets are met to first order (as far as the request, the held
+measurements and the bounds leave room), the request exactly. The eq. 4.11 targets of 5-17
+measurements conflict with each other and with the held ones, so eq. E's residual stays large;
+repeating eq. E at every step (``priority="weighted"``, the previous solver) overshoots on
+curved measurements: on the DEV_SEED "global modes" group 14 of 300 correlated edits missed
+their request by > 0.1 (chin_height 0.22 mm after step 1, 1.23 after step 2; p95 0.044), with
+eq. R after the first step none does (p95 0.0007; the propagated measurements' p95 distance to
+their targets 0.27 -> 0.45 std, median 0.004 -> 0.005). Without propagation (P empty) every
+step is eq. E, as before.
 
 The selected measurements that were neither asked for nor propagated (H) are held at their
 values; the change of coefficients is the smallest one that does all this, within the
 plausible range |w| <= ``max_sigma``:
 
-    min_w  sum_{j in S} (rho (m_j(w) - t_j) / s_j)^2 + sum_{j in P} (pi (m_j(w) - t_j) / s_j)^2
+(E) min_w  sum_{j in S} (rho (m_j(w) - t_j) / s_j)^2 + sum_{j in P} (pi (m_j(w) - t_j) / s_j)^2
            + sum_{j in H} (lambda (m_j(w) - m_j(w0)) / s_j)^2 + ||w - w_ref||^2,  |w| <= max_sigma
 
-(s_j the measurement's spread over the training heads; rho = 1000 makes S near hard
-constraints; pi = ``propagate_weight``, lambda = ``hold_weight``; w_ref = w0, plus the global
-followers' MAP change). A bounded linear least-squares problem per step (scipy ``lsq_linear``).
+(s_j the measurement's spread over the training heads; rho = ``request_weight`` = 1000 makes S
+near hard constraints (a larger rho alone does not help: 1e6 leaves the same 14 misses);
+pi = ``propagate_weight``, lambda = ``hold_weight``; w_ref = w0, plus the global followers' MAP
+change). A bounded linear least-squares problem per step (scipy ``lsq_linear``).
 ``method="linear"`` (default) solves it by Gauss-Newton (at most ``max_steps``, default 3) on
 the exact measurement of the *linearised blended* head V(w) = V0 + (w - w0) G
 (``subspace.linear_blend_basis``: one sparse LU of the blend system, factorised when the editor
@@ -107,7 +125,9 @@ class FaceEditor:
     part bindings are used when present), ``hold`` (measurement names held when not asked for;
     typically the selected ones), ``mode`` ("local" or "global"), ``correlate`` (eq. 4.11),
     ``min_correlation``, ``propagate_weight``, ``hold_weight``, ``max_sigma``, ``tol``,
-    ``max_blends``, ``method`` ("linear", "refine" or "binding"), ``pin_blend`` (default True: the
+    ``max_blends``, ``method`` ("linear", "refine" or "binding"), ``priority`` ("lexicographic":
+    the request first, eq. R after the first step; "weighted": eq. E at every step),
+    ``request_weight`` (rho), ``pin_blend`` (default True: the
     linearised blend with each small part's change kept inside its own core and transition rings,
     ``linear_blend_basis(pin_outside=True)``; False: the model's whole blend, through which a
     nose edit also shifts the eyes and mouth).
@@ -118,13 +138,16 @@ class FaceEditor:
     def __init__(self, space, measurements, binding, hold=(), mode: str = "local", correlate: bool = False,
                  min_correlation: float = 0.5, propagate_weight: float = 30.0, hold_weight: float = 3.0,
                  max_sigma: float = 3.0, tol: float = 0.01, max_blends: int = 8, method: str = "linear",
-                 pin_blend: bool = True, start: str = "jacobian", max_steps: int = 3):
+                 pin_blend: bool = True, start: str = "jacobian", max_steps: int = 3,
+                 priority: str = "lexicographic", request_weight: float = 1000.0):
         if method not in ("linear", "refine", "binding"):
             raise ValueError(f"method {method!r}: 'linear', 'refine' or 'binding'")
         if start not in ("jacobian", "binding"):
             raise ValueError(f"start {start!r}: 'jacobian' or 'binding'")
         if mode not in ("local", "global"):
             raise ValueError(f"mode {mode!r}: 'local' or 'global'")
+        if priority not in ("lexicographic", "weighted"):
+            raise ValueError(f"priority {priority!r}: 'lexicographic' or 'weighted'")
         self.space, self.ms, self.binding = space, measurements, binding
         self.hold = [measurements.index(h) for h in hold]
         self.mode, self.correlate = mode, bool(correlate)
@@ -132,6 +155,7 @@ class FaceEditor:
         self.hold_weight, self.max_sigma, self.tol = hold_weight, max_sigma, tol
         self.max_blends, self.method = max_blends, method
         self.start, self.max_steps = start, int(max_steps)
+        self.priority, self.request_weight = priority, float(request_weight)
         self.scale = binding.scale_
         self.correlation = getattr(binding, "correlation_", None)
         if self.correlate and self.correlation is None:
@@ -215,7 +239,7 @@ class FaceEditor:
 
     # -- solver -------------------------------------------------------------------------
     def _system(self, w, w_ref, cols, S, r_S, P, r_P, H, r_H, Jm):
-        rho = 1000.0
+        rho = self.request_weight
         rows = [rho * Jm[S][:, cols] / self.scale[S, None]]
         rhs = [rho * r_S / self.scale[S]]
         if len(P):
@@ -279,12 +303,17 @@ class FaceEditor:
         if self.method != "binding":
             # Gauss-Newton on the linearised blended head: dm/dw = dm/dP (analytic,
             # MeasurementSet.jacobian_points) . dP/dw (the blend's landmark rows, linear)
-            for _ in range(self.max_steps):
+            for gn in range(self.max_steps):
                 if steps[-1] < 0.1 * self.tol:
                     break
                 if not np.array_equal(w, w0):
                     Jm = self.jacobian_at(Pw)
-                dw = solve(w, m, Jm)
+                if P and self.priority == "lexicographic" and gn > 0:
+                    # restoration (eq. R): back onto m_S(w) = t_S with the least change of the
+                    # propagated and held measurements (their rows, right-hand side 0) and of w
+                    dw = self._solve(w, w, cols, S, t_S - m[S], P, np.zeros(len(P)), H, np.zeros(len(H)), Jm)
+                else:
+                    dw = solve(w, m, Jm)
                 w = w + dw
                 Pw = self._points(P0, w, w0)
                 m = self.ms.evaluate_points(Pw)
