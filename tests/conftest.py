@@ -24,9 +24,10 @@ FIRST_UNIT = {"test_browser.py", "test_export.py"}     # read the demo build onl
 LAST_UNIT = ("test_workflow.py", "test_slurm.py")      # read it and run builds of their own
 
 
+@pytest.hookimpl(tryfirst=True)   # before xdist reads the marks (pytest-xdist >= 3.9 reads them later anyway)
 def pytest_collection_modifyitems(config, items):
     """One xdist work unit per module (``xdist_group``), the demo-build readers first and the
-    builders last (run with ``--no-loadscope-reorder``, which keeps this order)."""
+    builders last (run with ``--no-loadscope-reorder``, pytest-xdist >= 3.8, which keeps this order)."""
     def unit(item):
         name = item.path.name
         return "demo_build_readers" if name in FIRST_UNIT else name
@@ -86,11 +87,20 @@ def demo_dir(tmp_path_factory):
     with _once(tmp_path_factory, "demo") as (out, made):
         if not made.exists():
             out.mkdir(parents=True, exist_ok=True)
-            cfg = SynthConfig()  # the demo defaults
-            for i in range(3):
-                write_scan(i, out, seed=7, n_scans=3, cfg=cfg)
-            write_manifest(out, 3)
-            made.write_text(json.dumps({"ok": True}))
+            rec = {"ok": False, "error": "interrupted"}
+            try:
+                cfg = SynthConfig()  # the demo defaults
+                for i in range(3):
+                    write_scan(i, out, seed=7, n_scans=3, cfg=cfg)
+                write_manifest(out, 3)
+                rec = {"ok": True}
+            except Exception as exc:  # recorded, so a waiting worker fails at once instead of redoing it
+                rec = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+                raise
+            finally:
+                made.write_text(json.dumps(rec))
+        rec = json.loads(made.read_text())
+    assert rec["ok"], f"the shared demo scans were not made: {rec['error']}"
     return out
 
 
@@ -112,8 +122,14 @@ def demo_build(tmp_path_factory):
             cfg.write_text(f"out: {out}\ninput:\n  demo:\n    n_scans: 6\n    seed: 0\n")
             cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(root / "Snakefile"), "--directory", str(root),
                    "--cores", "2", "--keep-going", "--configfile", str(cfg)]
-            r = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=1500)
-            made.write_text(json.dumps({"returncode": r.returncode, "stderr": r.stderr[-3000:]}))
+            rec = {"returncode": -1, "stderr": "interrupted"}
+            try:
+                r = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=1500)
+                rec = {"returncode": r.returncode, "stderr": r.stderr[-3000:]}
+            except subprocess.TimeoutExpired as exc:   # recorded: a waiting worker must not start a second build
+                rec = {"returncode": -1, "stderr": f"the demo build timed out after {exc.timeout:.0f} s"}
+            finally:
+                made.write_text(json.dumps(rec))
         rec = json.loads(made.read_text())
     assert rec["returncode"] == 0, rec["stderr"]
     return out

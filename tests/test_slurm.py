@@ -81,7 +81,7 @@ def slurm_build(demo_build, tmp_path_factory):
     targets.append(str(out / "model" / "female" / "status.json"))
     log_dir = base / "slurm_logs"
     cmd = ["timeout", "-k", "30", "900", str(Path(sys.executable).parent / "snakemake"), *targets,
-           "--snakefile", str(ROOT / "Snakefile"), "--directory", str(ROOT), "--profile", str(ROOT / "profiles" / "slurm-local"),
+           "--snakefile", str(ROOT / "Snakefile"), "--directory", str(base), "--profile", str(ROOT / "profiles" / "slurm-local"),
            "--configfile", str(cfg), "--slurm-logdir", str(log_dir)]
     ctl_log = _slurmctld_log()
     ctl_before = ctl_log.stat().st_size if ctl_log.exists() else 0

@@ -15,8 +15,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _snakemake(config: Path, *targets: str, cwd: Path = ROOT):
     # Targets first: --configfile takes several values and would swallow them.
+    # Each build works in its config's own folder (its own .snakemake: locks, incomplete markers,
+    # metadata), so builds running at once on the two test workers cannot clear each other's locks.
     cmd = [sys.executable, "-m", "snakemake", *targets, "--snakefile", str(ROOT / "Snakefile"), "--directory",
-           str(ROOT), "--cores", "2", "--keep-going", "--configfile", str(config)]
+           str(config.parent), "--cores", "2", "--keep-going", "--configfile", str(config)]
     return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, timeout=900)
 
 
@@ -155,13 +157,16 @@ def test_builds_of_any_size(tmp_path, demo_build):
     assert bind["ok"] and bind["metrics"]["n_val"] == 0 and "no validation heads given" in bind["metrics"]["split"]
     assert not (out / "rig").exists() and not (out / "map_edit").exists()
     assert sorted(p.name for p in (ROOT / "models").iterdir()) == repo_models   # nothing written into the repo
+    # nor into the working directory (the builds run in tmp_path): only the configs, out, the folder
+    assert {p.name for p in tmp_path.iterdir()} <= {"out", "folder", ".snakemake", "folder.yaml",
+                                                    *(f"demo{n}.yaml" for n in (1, 2, 3))}
     html = (out / "index.html").read_text()
     assert "measure/all/report.html" in html and "model/all/report.html" in html
     _BUILT["folder"] = (out, folder)
 
 
 def _build_cmd(config: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "snakemake", "--snakefile", str(ROOT / "Snakefile"), "--directory", str(ROOT),
+    return [sys.executable, "-m", "snakemake", "--snakefile", str(ROOT / "Snakefile"), "--directory", str(config.parent),
             "--cores", "2", "--keep-going", "--configfile", str(config), *extra]
 
 
