@@ -82,10 +82,12 @@ CURRENT_STABILIZER = {"neutralize_rounds": 1, "min_weight": 0.02}
 # The stabilizer is the current one for both (round 6 compares wraps only).
 NEW_STABILIZER = CURRENT_STABILIZER
 # The candidate of round 6 (issue 12 item 4): bidirectional correspondences at the fine NICP
-# levels (mu 2 at alpha 1, 0.3; chosen on the dev seed; not adopted after the report seed: an
-# option, ``Wrapper(backward_weight=...)``). Round 5's candidate (fine-level robust landmarks) and
-# the final projection (``projection_smoothness``) stay options, run with --variant.
-NEW = {"backward_weight": [0.0, 0.0, 2.0, 2.0]}
+# levels, the scan->template rows point-to-plane (mu 4 at alpha 1, 0.3; chosen on the dev seed
+# among point-to-point mu 0.5 / 1 / 2 and point-to-plane mu 2 / 4; the point-to-point mu 2 run of
+# the report seed is in the session-6 note of wrap.md). Round 5's candidate (fine-level robust
+# landmarks), fine-level landmarks (beta 1) and the final projection (``projection_smoothness``)
+# stay options, run with --variant.
+NEW = {"backward_weight": [0.0, 0.0, 4.0, 4.0], "backward_point_to_plane": True}
 PRIOR_ONLY = {"stiffness": [1e4], "landmark_weight": [0.0], "max_distance_mm": [3.0], "max_iter": 1}
 SETS = ("ict_neutral", "ict_expression", "surrey", "surrey_expression", "meshmonk")
 
@@ -538,8 +540,8 @@ def markdown(out):
            "(unbounded), NICP alpha 10, 1, jaw-closing stabilizer; `current` = the wrap at the start of this round "
            "(identity + 53 ICT expressions in [0, 1], NICP alpha 10, 3, 1, 0.3) with the stabilizer removing the "
            "wrap's expression once (template->scan correspondences only; the `Wrapper()` defaults); `new` = the same "
-           "plus scan->template correspondences at the two fine levels (mu 2 at alpha 1, 0.3, `NEW`; an option, "
-           "not adopted), same stabilizer; both on the active-set prior QP (the same minimiser "
+           "plus scan->template correspondences at the two fine levels (point-to-plane, mu 4 at alpha 1, 0.3, `NEW`), "
+           "same stabilizer; both on the active-set prior QP (the same minimiser "
            "as the BVLS of earlier rounds to 1e-12). Methods with the same settings share one wrap, timed once; "
            "methods with the same prior settings share the prior fit (its time counted in each). `s/scan (CPU)` = wrap wall seconds per scan on the loaded 2-core machine (process CPU seconds, all threads, which the load does not inflate).", ""]
     return "\n".join(md)

@@ -119,6 +119,9 @@ class OptimalStepNICP:
     backward_weight : None or mu per level: weight of the scan->template correspondences
         (0 at a level: template->scan only).
     backward_samples : at most this many scan samples (a fixed random subset) per iteration.
+    backward_point_to_plane : move the template point towards the scan sample only along the scan
+        normal there, n_j n_j^T (s_j - p_j) (no tangential pull: the point-to-point pull slides
+        vertices towards where the scan happens to be sampled densely).
     projection_smoothness : None or lambda of the final per-vertex projection.
     projection_iterations : closest-point rounds of the final projection.
     """
@@ -127,7 +130,7 @@ class OptimalStepNICP:
                  max_iter=5, tol_mm=0.02, max_distance_mm=(20.0, 10.0, 5.0, 3.0), max_angle_deg=90.0,
                  gamma=1.0, boundary_rings=1, point_to_plane=True, reject_boundary=True, refactor_fraction=None,
                  landmark_robust_mm=None, backward_weight=None, backward_samples=20000,
-                 projection_smoothness=None, projection_iterations=2):
+                 projection_smoothness=None, projection_iterations=2, backward_point_to_plane=False):
         if not (len(stiffness) == len(landmark_weight) == len(max_distance_mm)):
             raise ValueError("stiffness, landmark_weight and max_distance need one value per level")
         self.stiffness = tuple(float(a) for a in stiffness)
@@ -146,6 +149,7 @@ class OptimalStepNICP:
             raise ValueError("backward_weight needs one value per level")
         self.backward_weight = None if backward_weight is None else tuple(float(m) for m in backward_weight)
         self.backward_samples = int(backward_samples)
+        self.backward_point_to_plane = bool(backward_point_to_plane)
         self.projection_smoothness = None if projection_smoothness is None else float(projection_smoothness)
         self.projection_iterations = int(projection_iterations)
 
@@ -226,6 +230,9 @@ class OptimalStepNICP:
         if not ok.any():
             return m, cur
         b, f, r = bary[ok], fv[ok], (S - P)[ok]
+        if self.backward_point_to_plane:
+            nj = SN[ok]
+            r = nj * np.einsum("ij,ij->i", nj, r)[:, None]
         np.add.at(m, f.ravel(), b.ravel())
         for k in range(3):
             np.add.at(q, f[:, k], b[:, k:k + 1] * r)

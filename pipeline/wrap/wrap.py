@@ -53,7 +53,8 @@ NICP_CACHE_SIZE = 4
 # -> 0.60; ICT + bumps 0.75 -> 0.73; in-span ICT heads pay 0.18 -> 0.22 mm (p95 0.43 -> 0.59: a
 # softer last level lets vertices slide along the surface). Landmarks only at the coarse level:
 # the finer levels follow the dense term alone.
-# Scan->template correspondences (``backward_weight``) are an option, off: chosen on the dev seed
+# Scan->template correspondences (``backward_weight``), point-to-point (issue 12 round 6, not kept):
+# chosen on the dev seed
 # (1201, GT landmarks, mu 0 / 0.5 / 1 / 2 at alpha 1, 0.3: ICT expression head face mean 0.217 /
 # 0.213 / 0.211 / 0.210 mm, neutral 0.217 -> 0.211, + bumps 0.676 -> 0.676 and 0.952 -> 0.952),
 # on the report seed (1202, 3 heads a set) mu 2 gains 0.003-0.005 mm in the ICT face means but
@@ -61,6 +62,13 @@ NICP_CACHE_SIZE = 4
 # vertices (0.24 -> 0.30 mm: the point-to-point pull of the scan samples slides vertices) and on
 # Surrey heads (0.086 -> 0.092), for +1.1-1.4 s CPU a scan; it halves the scan-to-wrap p95 on
 # MeshMonk (0.487 -> 0.243) and leaves the bump rows (0.829 -> 0.825) (reports/bench/wrap.md).
+# Point-to-plane scan->template rows (the template point moves towards the scan sample along the
+# scan normal only; no tangential pull), mu 4 at alpha 1, 0.3, the default: dev seed ICT
+# expression 0.217 -> 0.202 mm (p95 0.592 -> 0.556), neutral 0.217 -> 0.204 (0.628 -> 0.601),
+# + bumps 0.676 -> 0.669 and 0.952 -> 0.942 (mu 2: 0.205, 0.207, 0.671, 0.944); report seed: every
+# ICT row better by 0.006-0.014 mm, but every Surrey row worse (surface 0.078 -> 0.084, p95 0.098
+# -> 0.126 on s000), which the dev choice (ICT sets only) did not see: an option, off
+# (``Wrapper(backward_weight=[0, 0, 4, 4])``), pending a dev run with the Surrey sets.
 PRIOR_SCHEDULE = {
     "stiffness": [10.0, 3.0, 1.0, 0.3],
     "landmark_weight": [3.0, 0.0, 0.0, 0.0],
@@ -81,7 +89,8 @@ NICP_ALONE = {
 
 NICP_KEYS = ("stiffness", "landmark_weight", "max_iter", "max_distance_mm", "max_angle_deg", "boundary_rings",
              "reject_boundary", "jaw_landmark_scale", "ear_landmark_scale", "refactor_fraction", "landmark_robust_mm",
-             "backward_weight", "backward_samples", "projection_smoothness", "projection_iterations")
+             "backward_weight", "backward_samples", "projection_smoothness", "projection_iterations",
+             "backward_point_to_plane")
 
 
 def _hashable(v):
@@ -141,7 +150,8 @@ class Wrapper:
     ``ear_landmark_scale``, ``refactor_fraction`` (None: template factorizations; f: re-weight
     per level), ``landmark_robust_mm`` (Geman-McClure landmark weights, None: off),
     ``backward_weight`` (scan->template correspondences per level, None: off; ``backward_samples``
-    scan samples), ``projection_smoothness`` (final per-vertex projection with a Laplacian term,
+    scan samples; ``backward_point_to_plane`` along the scan normal only), ``projection_smoothness``
+    (final per-vertex projection with a Laplacian term,
     None: off; ``projection_iterations`` rounds).
     Relaxation (``relax.tangential_relax``): ``relax_iterations`` (0: off) towards the Laplacian
     coordinates of ``relax_reference`` ("prior" fit or "template"), step ``relax_step``.
@@ -153,7 +163,8 @@ class Wrapper:
                  stiffness=None, landmark_weight=None, max_distance_mm=None, max_iter=None, max_angle_deg=90.0,
                  boundary_rings=1, reject_boundary=True, jaw_landmark_scale=0.5, ear_landmark_scale=1.0,
                  refactor_fraction=None, landmark_robust_mm=None, backward_weight=None, backward_samples=20000,
-                 projection_smoothness=None, projection_iterations=2, relax_iterations=0, relax_reference="prior",
+                 projection_smoothness=None, projection_iterations=2, backward_point_to_plane=True,
+                 relax_iterations=0, relax_reference="prior",
                  relax_step=0.5):
         self.prior_modes = prior_modes
         self.prior_iterations = prior_iterations
@@ -181,6 +192,7 @@ class Wrapper:
         self.backward_samples = backward_samples
         self.projection_smoothness = projection_smoothness
         self.projection_iterations = projection_iterations
+        self.backward_point_to_plane = backward_point_to_plane
         self.relax_iterations = relax_iterations
         self.relax_reference = relax_reference
         self.relax_step = relax_step
@@ -234,7 +246,8 @@ class Wrapper:
                 refactor_fraction=p["refactor_fraction"],
                 landmark_robust_mm=p["landmark_robust_mm"], backward_weight=p["backward_weight"],
                 backward_samples=p["backward_samples"], projection_smoothness=p["projection_smoothness"],
-                projection_iterations=p["projection_iterations"]).fit(self.base_.vertices, self.base_.faces, idx, scale)
+                projection_iterations=p["projection_iterations"],
+                backward_point_to_plane=p["backward_point_to_plane"]).fit(self.base_.vertices, self.base_.faces, idx, scale)
             while len(_NICP_CACHE) > NICP_CACHE_SIZE:
                 _NICP_CACHE.popitem(last=False)
         return _NICP_CACHE[key]
