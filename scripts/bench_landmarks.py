@@ -132,7 +132,7 @@ def ict_convention_floor(truth) -> np.ndarray | None:
     landmark vertices and the source's (Surrey: its iBUG-68 vertex map): the error a perfect
     ICT-convention landmarker would still have. None for ICT scans (0 by construction)."""
     from pipeline.face.base_model import INNER51, load_base
-    from pipeline.landmarks.align import umeyama
+    from pipeline.geometry.rigid import umeyama
     from pipeline.face.surface import ScanSurface
     from pipeline.face.prior import fit_shape_prior
 

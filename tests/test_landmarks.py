@@ -11,7 +11,8 @@ import trimesh
 from pipeline.face.base_model import INNER51, JAW, load_base
 from pipeline.core.render import MeshRenderer, look_at
 from pipeline.core.status import StageError
-from pipeline.landmarks.align import Similarity, robust_umeyama, umeyama
+from pipeline.geometry.rigid import Similarity, umeyama
+from pipeline.landmarks.align import robust_umeyama
 from pipeline.landmarks.backproject import SurfaceSnapper, lift, surface_points
 
 
@@ -291,7 +292,7 @@ def test_ear_icp_recovers_ears_of_another_head():
     base, Q, F, truth = _other_head()
     NQ, NB = vertex_normals(Q, F), vertex_normals(base.vertices, base.faces)
     for side in (0, 1):
-        fit = EarICP().fit(Q, NQ, base, side, NB)
+        fit = EarICP().fit(Q, NQ, base, side, NB).fit_
         assert fit is not None and fit.kind == "nonrigid"
         before = np.linalg.norm(base.vertices[base.ear_landmarks[side]] - truth[side], axis=1).mean()
         after = np.linalg.norm(fit.points - truth[side], axis=1).mean()
@@ -308,7 +309,7 @@ def test_ear_icp_declines_a_scan_without_ears():
     # Cut the right ear away (a hole where the scanner saw hair): the 3D fit must decline so
     # the caller falls back to the 2D registration / the aligned base ear.
     keep = np.linalg.norm(Q - truth[0].mean(axis=0), axis=1) > 45.0
-    fit = EarICP().fit(Q[keep], vertex_normals(Q, F)[keep], base, 0, vertex_normals(base.vertices, base.faces))
+    fit = EarICP().fit(Q[keep], vertex_normals(Q, F)[keep], base, 0, vertex_normals(base.vertices, base.faces)).fit_
     assert fit is None
 
 
@@ -440,8 +441,9 @@ def test_ear_point_over_a_hole_keeps_its_fitted_position():
     truth = V[base.ear_landmarks.reshape(-1)]
     with MeshRenderer(scan, 384, 384) as R:
         key = R.add_mesh(trimesh.Trimesh(base.vertices, base.faces, process=False), use_color=False)
-        ears, conf, _ = EarLandmarker().fit(R, base, sim, SurfaceSnapper(Vs, Fs), key)
-        snapped, _, _ = EarLandmarker(max_snap_mm=np.inf).fit(R, base, sim, SurfaceSnapper(Vs, Fs), key)
+        lm = EarLandmarker().fit(R, base, sim, SurfaceSnapper(Vs, Fs), key)
+        ears, conf = lm.ears_, lm.confidence_
+        snapped = EarLandmarker(max_snap_mm=np.inf).fit(R, base, sim, SurfaceSnapper(Vs, Fs), key).ears_
     err = np.linalg.norm(ears - truth, axis=1)
     err_snapped = np.linalg.norm(snapped - truth, axis=1)
     assert err[k] < 3.0 and err[k] < err_snapped[k] - 1.0, (err[k], err_snapped[k])

@@ -191,15 +191,14 @@ def load_ground_truth(scan_dir: str | Path) -> dict:
 
 
 def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Rigid 4x4 ``T`` minimising sum |T src - dst|^2 (Kabsch / Umeyama without scale)."""
+    """Rigid 4x4 ``T`` minimising sum |T src - dst|^2 over the rows finite in both (Kabsch:
+    ``geometry.rigid.fit_similarity`` without scale)."""
+    from ..geometry.rigid import fit_similarity
+
     ok = np.isfinite(src).all(1) & np.isfinite(dst).all(1)
-    a, b = src[ok], dst[ok]
-    ca, cb = a.mean(0), b.mean(0)
-    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    R, t, _ = fit_similarity(src[ok], dst[ok], scale=False)
     T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, cb - R @ ca
+    T[:3, :3], T[:3, 3] = R, t
     return T
 
 
@@ -412,16 +411,10 @@ def _surrey_holes(pts: np.ndarray, nrm: np.ndarray, L: np.ndarray, rng, cfg: Sur
 
 def _closest_on(Vs: np.ndarray, Fs: np.ndarray, X: np.ndarray):
     """Closest points of ``X`` on the triangle mesh (Vs, Fs): (triangle ids, barycentric (n, 3),
-    distances), through open3d's RaycastingScene."""
-    import open3d as o3d
+    distances), through ``geometry.closest.ClosestPointIndex``."""
+    from ..geometry.closest import ClosestPointIndex
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(Vs, np.float32)), o3d.core.Tensor(np.asarray(Fs, np.uint32)))
-    r = scene.compute_closest_points(o3d.core.Tensor(np.asarray(X, np.float32)))
-    tri = r["primitive_ids"].numpy().astype(np.int64)
-    uv = r["primitive_uvs"].numpy().astype(float)
-    bary = np.c_[1.0 - uv.sum(1), uv]
-    d = np.linalg.norm(r["points"].numpy() - X, axis=1)
+    d, tri, bary, _ = ClosestPointIndex(Vs, Fs).query(np.asarray(X, float))
     return tri, bary, d
 
 

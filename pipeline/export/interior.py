@@ -61,7 +61,7 @@ def rigid_groups(interior: Interior) -> dict[str, np.ndarray]:
 
 class InteriorFit:
     """Fit the interior to a head (see module docstring). ``fit(base_vertices, head_vertices,
-    skin_mask)``; fitted: ``vertices_`` (M, 3) mm, ``similarity_`` (group -> landmarks.align
+    skin_mask)``; fitted: ``vertices_`` (M, 3) mm, ``similarity_`` (group -> geometry.rigid
     Similarity), ``W_`` (M, N) sparse interpolation of skin displacements for the soft vertices,
     ``rigid_`` (M,) group index or -1, ``seam_`` (M,) bool (snapped to a skin vertex)."""
 
@@ -76,7 +76,7 @@ class InteriorFit:
     def fit(self, base_vertices: np.ndarray, head_vertices: np.ndarray, skin_mask: np.ndarray) -> "InteriorFit":
         from scipy.spatial import cKDTree
 
-        from ..landmarks.align import umeyama
+        from ..geometry.rigid import umeyama
 
         it = self.interior if self.interior is not None else load_interior()
         self.interior_ = it

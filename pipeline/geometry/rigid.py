@@ -14,6 +14,8 @@ scipy's ``Rotation.align_vectors`` neither centres nor scales; ``random_rigid`` 
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 
@@ -109,3 +111,53 @@ def random_rigid(rng: np.random.Generator, max_angle_deg: float = 10.0, max_shif
     T[:3, :3] = Rotation.from_rotvec(axis * np.deg2rad(rng.uniform(0, max_angle_deg))).as_matrix()
     T[:3, 3] = rng.uniform(-max_shift_mm, max_shift_mm, 3)
     return T
+
+
+@dataclass
+class Similarity:
+    """x -> s R x + t, the record the landmark stage writes and export fits (``to_json``)."""
+
+    scale: float
+    rotation: np.ndarray     # (3, 3)
+    translation: np.ndarray  # (3,)
+    rms: float = float("nan")  # landmark residual after alignment (target units)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        M = np.eye(4)
+        M[:3, :3] = self.scale * self.rotation
+        M[:3, 3] = self.translation
+        return M
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        return np.asarray(points, float) @ (self.scale * self.rotation).T + self.translation
+
+    def inverse(self) -> "Similarity":
+        Ri = self.rotation.T
+        return Similarity(1.0 / self.scale, Ri, -(Ri @ self.translation) / self.scale, self.rms)
+
+    @classmethod
+    def from_matrix(cls, M: np.ndarray) -> "Similarity":
+        A = np.asarray(M, float)[:3, :3]
+        s = float(np.cbrt(np.linalg.det(A)))
+        return cls(s, A / s, np.asarray(M, float)[:3, 3].copy())
+
+    def to_json(self) -> dict:
+        return {"scale": float(self.scale), "rotation": self.rotation.tolist(),
+                "translation": self.translation.tolist(), "matrix": self.matrix.tolist(), "rms": float(self.rms)}
+
+
+def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None) -> Similarity:
+    """The ``Similarity`` mapping ``source`` (N, 3) onto ``target`` (N, 3) (``fit_similarity`` with
+    weights normalised; NaN rows and rows of weight 0 are ignored), with its weighted RMS residual."""
+    source, target = np.asarray(source, float), np.asarray(target, float)
+    ok = np.isfinite(source).all(axis=1) & np.isfinite(target).all(axis=1)
+    w = np.ones(len(source)) if weights is None else np.asarray(weights, float)
+    ok &= w > 0
+    if ok.sum() < 3:
+        raise ValueError(f"similarity needs at least 3 landmark pairs, got {int(ok.sum())}")
+    R, t, s = fit_similarity(source[ok], target[ok], w[ok] / w[ok].sum())
+    sim = Similarity(float(s), R, t)
+    res = np.linalg.norm(sim.apply(source[ok]) - target[ok], axis=1)
+    sim.rms = float(np.sqrt(np.average(res ** 2, weights=w[ok])))
+    return sim

@@ -7,7 +7,7 @@ Stages, one concept per module:
 * ``detect``: dlib's HOG frontal face detector (view scores) and 68-point iBUG shape predictor.
 * ``backproject``: pixels -> 3D through the depth buffer, snapped to the scan surface as
   (triangle, barycentric); points that miss the surface are recovered along their ray.
-* ``align``: the ``Similarity`` record and robust Umeyama from landmark pairs (on
+* ``align``: robust Umeyama from landmark pairs (the ``Similarity`` record is ``geometry.rigid``'s; on
   ``pipeline.geometry.rigid``).
 * ``ears``: ear landmarks by registering the base mesh's rendered ear to the scan's in side
   views (OpenCV ECC on normal images).

@@ -4,63 +4,14 @@
 closed form ("Least-squares estimation of transformation parameters between two point
 patterns", PAMI 1991, eqs. 34-42) from the house's one implementation,
 ``pipeline.geometry.rigid.fit_similarity`` (least-squares scale, not trimesh's ratio of
-spreads). Here: the ``Similarity`` record the landmark stage writes, NaN-tolerant pairs and the
-iterative outlier rejection of ``robust_umeyama``.
+spreads). The ``Similarity`` record and the NaN-tolerant ``umeyama`` live in ``geometry.rigid``
+(export fits them too); here: the iterative outlier rejection of ``robust_umeyama``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-
-@dataclass
-class Similarity:
-    scale: float
-    rotation: np.ndarray     # (3, 3)
-    translation: np.ndarray  # (3,)
-    rms: float = float("nan")  # landmark residual after alignment (target units)
-
-    @property
-    def matrix(self) -> np.ndarray:
-        M = np.eye(4)
-        M[:3, :3] = self.scale * self.rotation
-        M[:3, 3] = self.translation
-        return M
-
-    def apply(self, points: np.ndarray) -> np.ndarray:
-        return np.asarray(points, float) @ (self.scale * self.rotation).T + self.translation
-
-    def inverse(self) -> "Similarity":
-        Ri = self.rotation.T
-        return Similarity(1.0 / self.scale, Ri, -(Ri @ self.translation) / self.scale, self.rms)
-
-    @classmethod
-    def from_matrix(cls, M: np.ndarray) -> "Similarity":
-        A = np.asarray(M, float)[:3, :3]
-        s = float(np.cbrt(np.linalg.det(A)))
-        return cls(s, A / s, np.asarray(M, float)[:3, 3].copy())
-
-    def to_json(self) -> dict:
-        return {"scale": float(self.scale), "rotation": self.rotation.tolist(),
-                "translation": self.translation.tolist(), "matrix": self.matrix.tolist(), "rms": float(self.rms)}
-
-
-def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None) -> Similarity:
-    """Similarity mapping ``source`` (N, 3) onto ``target`` (N, 3); NaN rows are ignored."""
-    source, target = np.asarray(source, float), np.asarray(target, float)
-    ok = np.isfinite(source).all(axis=1) & np.isfinite(target).all(axis=1)
-    w = np.ones(len(source)) if weights is None else np.asarray(weights, float)
-    ok &= w > 0
-    if ok.sum() < 3:
-        raise ValueError(f"similarity needs at least 3 landmark pairs, got {int(ok.sum())}")
-    from ..geometry.rigid import fit_similarity
-
-    R, t, s = fit_similarity(source[ok], target[ok], w[ok] / w[ok].sum())
-    sim = Similarity(float(s), R, t)
-    res = np.linalg.norm(sim.apply(source[ok]) - target[ok], axis=1)
-    sim.rms = float(np.sqrt(np.average(res ** 2, weights=w[ok])))
-    return sim
+from ..geometry.rigid import Similarity, umeyama
 
 
 def robust_umeyama(source, target, n_iter: int = 3, cutoff: float = 2.5) -> tuple[Similarity, np.ndarray]:

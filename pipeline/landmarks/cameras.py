@@ -61,7 +61,7 @@ def robust_sphere(vertices: np.ndarray) -> tuple[np.ndarray, float]:
 
 def pose_to_scan(pose_base: np.ndarray, inv) -> np.ndarray:
     """A base-frame camera expressed in the scan frame through the inverse similarity ``inv``
-    (``align.Similarity``; rigid part only: the scale moves the eye, the view is the same
+    (``geometry.rigid.Similarity``; rigid part only: the scale moves the eye, the view is the same
     picture)."""
     out = np.eye(4)
     out[:3, :3] = inv.rotation @ pose_base[:3, :3]

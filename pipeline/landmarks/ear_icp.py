@@ -71,7 +71,7 @@ def point_to_plane_step(p: np.ndarray, q: np.ndarray, n: np.ndarray) -> tuple[np
 
 
 class EarICP:
-    """Estimator: ``fit(scan_points_base, scan_normals_base, base, side)`` -> ``EarFit`` or None.
+    """Estimator: ``fit(scan_points_base, scan_normals_base, base, side)`` -> self, ``fit_`` an ``EarFit`` or None.
 
     Parameters: ``radius`` of the ear patch (mm), ICP iterations, the annealed rejection
     distance (``max_dist`` -> ``min_dist`` mm), ``normal_dot``, number of identity modes and
@@ -102,7 +102,13 @@ class EarICP:
         near = np.where((np.linalg.norm(V - c, axis=1) < self.radius) & (V[:, 0] * sign > 0))[0]
         return np.union1d(near, base.ear_landmarks[side])
 
-    def fit(self, Q: np.ndarray, NQ: np.ndarray, base, side: int, base_normals: np.ndarray) -> EarFit | None:
+    def fit(self, Q: np.ndarray, NQ: np.ndarray, base, side: int, base_normals: np.ndarray) -> "EarICP":
+        """Register the base ear patch of ``side`` to the scan points ``Q`` (normals ``NQ``, base
+        frame); returns self with ``fit_`` (an ``EarFit``, or None when no start is accepted)."""
+        self.fit_ = self._fit_side(Q, NQ, base, side, base_normals)
+        return self
+
+    def _fit_side(self, Q: np.ndarray, NQ: np.ndarray, base, side: int, base_normals: np.ndarray) -> EarFit | None:
         from scipy.spatial import cKDTree
 
         idx = self.patch(base, side)

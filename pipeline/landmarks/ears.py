@@ -163,10 +163,15 @@ class EarLandmarker:
         eye = center + np.array([side * self.distance, 0.0, 0.0])
         return look_at(eye, center, (0.0, 1.0, 0.0))
 
-    def fit(self, R, base, sim, snap_to, base_key: int):
-        """Ear points (12, 3) in the scan frame, confidence (12,), QA images [(name, rgb)].
+    def fit(self, R, base, sim, snap_to, base_key: int) -> "EarLandmarker":
+        """Fit the ear points; returns self with ``ears_`` (12, 3) in the scan frame,
+        ``confidence_`` (12,), ``images_`` (QA images [(name, rgb)]) and ``kinds_``.
 
         ``R`` renders the scan as mesh 0 and the grey base head as ``base_key``."""
+        self.ears_, self.confidence_, self.images_ = self._fit(R, base, sim, snap_to, base_key)
+        return self
+
+    def _fit(self, R, base, sim, snap_to, base_key: int):
         import cv2
 
         from .backproject import lift, lift_silhouette
@@ -204,7 +209,7 @@ class EarLandmarker:
             R.show(0)
             rs = R.render(_pose_to_scan(pose_b, inv))
             uv_b = rb.project(V[idx])
-            fit3d = icp.fit(Q, NQ, base, k, NB) if self.method == "icp" else None
+            fit3d = icp.fit(Q, NQ, base, k, NB).fit_ if self.method == "icp" else None
             if fit3d is not None:
                 fitted = inv.apply(fit3d.points)
                 snap = snap_to(fitted)

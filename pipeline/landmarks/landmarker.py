@@ -80,7 +80,8 @@ from ..core.progress import progress
 from ..core.render import MeshRenderer
 from ..core.status import StageError
 from . import cameras as cam
-from .align import Similarity, robust_umeyama
+from ..geometry.rigid import Similarity
+from .align import robust_umeyama
 from .backproject import SurfaceSnapper, lift, lift_landmarks
 from .cameras import pose_to_scan, robust_sphere
 from .detect import NO_FACE, apply_affine, detect_face, predict_landmarks, rotate_image
@@ -399,7 +400,8 @@ class ScanLandmarker:
                 t = time.perf_counter()
                 key = R.add_mesh(trimesh.Trimesh(base.vertices, base.faces, process=False), use_color=False)
                 ears = EarLandmarker(method=self.ear_method)
-                out.ears, out.ear_confidence, out.ear_images = ears.fit(R, base, out.similarity, snap_to, key)
+                ears.fit(R, base, out.similarity, snap_to, key)
+                out.ears, out.ear_confidence, out.ear_images = ears.ears_, ears.confidence_, ears.images_
                 out.ear_kinds = ears.kinds_
                 out.ear_names = base.ear_landmark_labels()
                 T["ears"] = time.perf_counter() - t

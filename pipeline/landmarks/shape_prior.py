@@ -11,7 +11,7 @@ detected ones (``weight``): two estimates with largely independent errors. This 
 automatic landmarking of thesis section 4.5.4.
 
 The fit is by hand (a few lines of least squares), since it is the method; Umeyama is
-``align.umeyama``. Settings were chosen on demo seed 3 (not the benchmark's seed 0); note the
+``geometry.rigid.umeyama``. Settings were chosen on demo seed 3 (not the benchmark's seed 0); note the
 demo heads are drawn from the same model, which favours this prior (see the benchmark).
 """
 from __future__ import annotations
@@ -24,7 +24,7 @@ BROWS = np.arange(17, 27)
 def model_landmarks(points: np.ndarray, base, use: np.ndarray, n_modes: int = 10, reg: float = 1.0,
                     n_iter: int = 5) -> np.ndarray:
     """(68, 3) model landmarks fitted to ``points[use]`` (any similarity frame), in that frame."""
-    from .align import Similarity, umeyama
+    from ..geometry.rigid import Similarity, umeyama
 
     lm = np.asarray(base.landmarks68)
     M0 = base.vertices[lm].astype(float)

@@ -211,7 +211,8 @@ def skinned_glb_bytes(rig: Rig, name: str = "character", max_influences: int = 4
     import pygltflib
     from pygltflib import (GLTF2, Accessor, Asset, Attributes, Buffer, BufferView, Mesh, Node, Primitive, Scene,
                            Skin)
-    import trimesh
+
+    from ..geometry.topology import vertex_normals
 
     J = rig.n_joints
     mm = 1.0 / M_TO_MM
@@ -223,7 +224,7 @@ def skinned_glb_bytes(rig: Rig, name: str = "character", max_influences: int = 4
     w32[:, 0] = np.float32(1.0) - w32[:, 1:].sum(1, dtype=np.float32)   # float32 sums exactly one
     jidx[w32 == 0] = 0
     pos = (rig.vertices * mm).astype(np.float32)
-    nrm = trimesh.Trimesh(rig.vertices, rig.faces, process=False).vertex_normals.astype(np.float32)
+    nrm = vertex_normals(rig.vertices, rig.faces, weighting="angle").astype(np.float32)   # trimesh's, the one implementation
     ibm = np.linalg.inv(G).transpose(0, 2, 1).astype(np.float32)          # column-major
     blobs = [pos.tobytes(), nrm.tobytes(), jidx.astype(np.uint16).tobytes(), w32.tobytes(),
              rig.faces.astype(np.uint32).tobytes(), ibm.tobytes()]
