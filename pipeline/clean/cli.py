@@ -70,9 +70,7 @@ def clean_one(scan: str, out: str, params, record_failure: bool = False, scan_id
         if limit and len(full.vertices) > limit:
             from .working import working_copy
 
-            release_freed_memory()
             shown, info["working_copy"] = working_copy(full, limit, params.max_hole_mm)
-            release_freed_memory()
             save_mesh(shown, out / info["working_copy"]["file"])
             st.outputs["working"] = info["working_copy"]["file"]
             log.info("%s: %d vertices: landmarks and wrap read a working copy of %d vertices (%s), the "
@@ -154,15 +152,19 @@ def keep_freed_memory() -> bool:
 
 
 def release_freed_memory() -> None:
-    """Give the heap's free pages back to the kernel (glibc ``malloc_trim(0)``) between the
-    phases of ``clean_one`` (repair, write, working copy): the memory ``keep_freed_memory`` keeps
-    for the repair's temporaries would otherwise stay resident under the decimation's own
-    allocations (5 M vertices: 6.7 GB peak RSS instead of 4.1 GB). A no-op without glibc."""
+    """After the repair: the heap's free pages back to the kernel (glibc ``malloc_trim(0)``) and
+    glibc's default thresholds again (128 kB: large blocks ``mmap``ed, freed ones returned), so the
+    memory ``keep_freed_memory`` kept for the repair's temporaries is not held under the write and
+    the decimation's own allocations (with the reuse settings left on, the 5 M probe peaked at
+    6.2-6.7 GB in the working-copy phase against 2.9 GB in the repair). A no-op without glibc."""
     import ctypes
     import ctypes.util
 
     try:
-        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.malloc_trim(0)
+        libc.mallopt(-3, 128 * 1024)   # M_MMAP_THRESHOLD: glibc's default
+        libc.mallopt(-1, 128 * 1024)   # M_TRIM_THRESHOLD: glibc's default
     except (OSError, AttributeError):
         pass
 
