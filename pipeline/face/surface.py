@@ -16,7 +16,7 @@ import logging
 import numpy as np
 
 from ..geometry.closest import ClosestPointIndex
-from ..geometry.topology import boundary_vertices
+from ..geometry.topology import boundary_vertices, vertex_normals
 
 log = logging.getLogger("scan3dmm.face")
 
@@ -71,11 +71,7 @@ class ScanSurface:
         if getattr(self, "_samples", None) is None or self._samples[0] != max_samples:
             v = self.vertices.astype(float)
             f = self.faces.astype(np.int64)
-            fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # area-weighted
-            vn = np.zeros_like(v)
-            for k in range(3):
-                np.add.at(vn, f[:, k], fn)
-            vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-20)
+            vn = vertex_normals(v, f)  # area-weighted
             keep = np.zeros(len(v), bool)
             keep[f[~self.on_boundary].ravel()] = True
             keep[f[self.on_boundary].ravel()] = False

@@ -117,7 +117,7 @@ class OptimalStepNICP:
         factorization). Meant for a template already placed (a shape-prior start): far from the
         scan every landmark is "far" and would lose its pull.
     backward_weight : None or mu per level: weight of the scan->template correspondences
-        (0 at a level: template->scan only).
+        (0 at a level: template->scan only). Needs ``refactor_fraction=None`` (an error otherwise).
     backward_samples : at most this many scan samples (a fixed random subset) per iteration.
     backward_point_to_plane : move the template point towards the scan sample only along the scan
         normal there, n_j n_j^T (s_j - p_j) (no tangential pull: the point-to-point pull slides
@@ -147,6 +147,10 @@ class OptimalStepNICP:
         self.landmark_robust_mm = None if landmark_robust_mm is None else float(landmark_robust_mm)
         if backward_weight is not None and len(backward_weight) != len(stiffness):
             raise ValueError("backward_weight needs one value per level")
+        if backward_weight is not None and refactor_fraction is not None and any(float(m) > 0 for m in backward_weight):
+            # the scan->template rows enter through the fixed template factorization's blended targets
+            raise ValueError("backward_weight needs refactor_fraction=None (the re-weighted factorizations "
+                             "have no rows for the scan->template correspondences)")
         self.backward_weight = None if backward_weight is None else tuple(float(m) for m in backward_weight)
         self.backward_samples = int(backward_samples)
         self.backward_point_to_plane = bool(backward_point_to_plane)
