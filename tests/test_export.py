@@ -200,4 +200,9 @@ def test_every_glb_of_the_demo_build_validates(demo_build):
         err = next(iter(rec["metrics"]["slider_error"].values()))
         assert {"pm1", "pm2", "steps"} <= set(err) and err["pm1"]["measure_error"] <= err["pm2"]["measure_error"] + 1e-3
         local = [e for k, e in rec["metrics"]["slider_error"].items() if k.endswith("@local")]
-        assert local and all(e["exact"] == "blend" and e["pm2"]["exact_max_mm"] >= 0 for e in local)
+        assert local and all(e["exact"] == "blend" for e in local)
+        # the linear slider departs from the blended head more at 2 std than at 1 (a linearisation
+        # error grows with the step), and some slider moves the head at all
+        assert all(np.isfinite(e["pm2"]["exact_max_mm"]) and e["pm1"]["exact_max_mm"] <= e["pm2"]["exact_max_mm"] + 1e-3
+                   for e in local), [(e["pm1"]["exact_max_mm"], e["pm2"]["exact_max_mm"]) for e in local]
+        assert max(e["pm2"]["exact_max_mm"] for e in local) > 0.05
