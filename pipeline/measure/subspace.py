@@ -172,8 +172,8 @@ def linear_blend_basis(model, pin_outside: bool = False) -> tuple[np.ndarray, np
     is linear in the part shapes X_d = mean_d + sum_k w_k std_k phi_k. One sparse LU of the
     blended system (scipy ``splu``) is factorised once here and solved for all K coefficient
     columns at once; editing then never re-blends (an edit is a few small dense solves). The
-    system is the one ``pipeline.model.blend.LaplacianBlender`` solves (written again here, not
-    imported, because the blender refactorises per call and does not expose its operator).
+    system is the one ``pipeline.model.blend.LaplacianBlender`` solves (its ``operator``: the
+    part Laplacians and L_b; the blender refactorises per call, so the factorisation is here).
 
     ``pin_outside`` (the local edit's blend, section 4.4): the columns of a small part d are
     solved on its own transition zone only (the free vertices with blend weight w_d > 0: core
@@ -183,8 +183,6 @@ def linear_blend_basis(model, pin_outside: bool = False) -> tuple[np.ndarray, np
     solve carries d's change into the neighbours' cores (mostly as a translation: 93-99 % of
     the neighbour core's movement on a DEV_SEED group). The facial mask's columns are the same
     either way: the small parts ride on the mask (its fixed vertices are the blend's boundary)."""
-    import igl
-    import scipy.sparse as sp
     from scipy.sparse.linalg import splu
 
     from ..model.parts import MASK
@@ -192,19 +190,10 @@ def linear_blend_basis(model, pin_outside: bool = False) -> tuple[np.ndarray, np
     parts = model.parts
     W = np.asarray(parts.weight, float)
     U, Kf = np.flatnonzero(~parts.fixed), np.flatnonzero(parts.fixed)
-    faces = np.asarray(model.faces, np.int64)
     fill = np.asarray(model.base_vertices, float)
-    shapes = model.part_shapes(None)
     res = model.generate(None)
     R = res.rotations if res.rotations is not None else np.tile(np.eye(3), (parts.n_parts, 1, 1))
-    Ls, Lb = [], None
-    for d in range(parts.n_parts):
-        Xd = fill.copy()
-        Xd[model.regions[d]] = shapes[d]
-        L = igl.cotmatrix(Xd, faces).tocsr()
-        Ls.append(L)
-        Lb = sp.diags(W[d]) @ L if Lb is None else Lb + sp.diags(W[d]) @ L
-    Lb = Lb.tocsr()
+    _, Ls, Lb = model.blender.operator(model.part_shapes(None))
     lu = splu(Lb[U][:, U].tocsc())
     LbUK = Lb[U][:, Kf]
     ks = [len(e) for e in model.eigenvectors]

@@ -55,24 +55,31 @@ class LaplacianBlender:
         self.fixed = np.flatnonzero(parts.fixed)
         self.regions = [parts.region_index(d) for d in range(parts.n_parts)]
 
-    def blend(self, part_shapes: list[np.ndarray]) -> BlendResult:
-        """Blend part shapes (``part_shapes[d]`` (n_d, 3) on region d) into a head (N, 3)."""
+    def operator(self, part_shapes: list[np.ndarray]) -> tuple[list[np.ndarray], list[sp.csr_matrix], sp.csr_matrix]:
+        """(X_d the full-size part shapes (``fill`` outside region d), L_d their cotangent
+        Laplacians (libigl), the blended operator L_b = sum_d diag(w_d) L_d), eq. 4.5's left side;
+        also what the measurement editor linearises (``measure.subspace.linear_blend_basis``)."""
         import igl
 
-        P = self.parts.n_parts
         W = self.parts.weight
-        U, K = self.free, self.fixed
-        X, Ls, deltas = [], [], []
-        Lb = None
-        for d in range(P):
+        X, Ls, Lb = [], [], None
+        for d in range(self.parts.n_parts):
             Xd = self.fill.copy()
             Xd[self.regions[d]] = part_shapes[d]
-            L = igl.cotmatrix(Xd, self.faces)
+            L = igl.cotmatrix(Xd, self.faces).tocsr()
             Ld = sp.diags(W[d]) @ L
             Lb = Ld if Lb is None else Lb + Ld
             X.append(Xd)
-            deltas.append(L @ Xd)
-        Lb = Lb.tocsr()
+            Ls.append(L)
+        return X, Ls, Lb.tocsr()
+
+    def blend(self, part_shapes: list[np.ndarray]) -> BlendResult:
+        """Blend part shapes (``part_shapes[d]`` (n_d, 3) on region d) into a head (N, 3)."""
+        P = self.parts.n_parts
+        W = self.parts.weight
+        U, K = self.free, self.fixed
+        X, Ls, Lb = self.operator(part_shapes)
+        deltas = [L @ Xd for L, Xd in zip(Ls, X)]
         x = X[MASK].copy()
         lu = splu(Lb[U][:, U].tocsc())
         rhs_fixed = Lb[U][:, K] @ x[K]
