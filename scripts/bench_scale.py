@@ -543,6 +543,18 @@ PROFILE_NOTES = """## What changed in clean, and why (session 8)
 * **Same output**: 3 demo scans (seed 0, s000-s002): `clean.ply`, the 30k `working.ply` and every
   `qa_before`/`qa_after` count byte-identical to the landed clean, so the landmark errors are unchanged.
   At 5 M: 1 component, 3 holes, neck 853.4 mm, 0 defects, as landed.
+* **5 M clean, one `scan3dmm clean` each (niced, shared machine; CPU = user + sys)**: landed 250 s CPU /
+  4075 MB (earlier run); one edge sort + counts from the repair, default malloc: 231 s CPU (127 + 104) /
+  4072 MB at load 9.3; + malloc reuse kept to the end: 143 s / 6698 MB; + `malloc_trim` between phases:
+  138 s / 6245 MB; + default thresholds restored after the repair (the committed code, the table above):
+  135 s CPU (111 + 24), 176 s wall, 5253 MB. The repair phase peaks at 2857 MB in all of them; the peak is in
+  the write + working-copy phase (trimesh copy, PLY export, fast-simplification, colour lookup).
+  The 0.1-2 M `new` rows ran with the malloc reuse kept to the end (before the restore after the repair);
+  the 0.1 M later stages and the landed chain's later stages are the earlier run's (marked *).
+* **Target** (5 M clean -> texture <= 180 s wall, <= 4 GB): NOT met: clean alone 176 s wall at load ~5,
+  its peak 5.25 GB with the malloc reuse (4.07 GB without it, at 231 s CPU); texture (not clean's code) 78 s
+  CPU / 3924 MB in this run. Left: the write and working-copy phase (~45 s CPU, the peak): write the PLY from
+  the arrays without trimesh, decimate from the arrays, and find what the heap keeps there.
 * Issue 16: `geometry.topology` has no edge topology; its `components(vertex_adjacency(F))` gives the
   same labels as `repair.vertex_components` but at 2 M vertices 5.52 s / 499 MB traced against 1.09 s /
   251 MB, and `boundary_loops` (a Python walk over every face) 15.2 s at 1 M against 2.8 s for
