@@ -150,6 +150,61 @@ def dev_diagnosis(base, parts, ms, n, n_val, n_edits: int) -> dict:
             "cpu_seconds": time.process_time() - t}
 
 
+def correlated_editors(space, res, ms, priority: str) -> dict:
+    hold = res.selection["selected"]
+    return {f"ours {m} + correlation": FaceEditor(space, ms, res.binding, hold=hold, mode=m, correlate=True,
+                                                  priority=priority) for m in ("local", "global")}
+
+
+def correlated_dev(base, parts, ms, n, n_val, n_edits: int) -> dict:
+    """Correlated edits (eq. 4.11) on the DEV_SEED "global modes" group, the request first
+    (lexicographic, eq. R after the first step) against every step on all targets (weighted, the
+    previous solver), same edits: the request's error and the propagated measurements' distance
+    to their targets (std)."""
+    t = time.process_time()
+    heads, is_val, model = group_data(sample_heads, n, n_val, DEV_SEED, base, parts)
+    space = PartSubspace(model)
+    s = VARIANTS["tol 0.2 %"]
+    res = bind_measurements(space, ms, base, heads[~is_val], heads[is_val], s["min_r2"], s["tol"], s["pool"])
+    hold = res.selection["selected"]
+    out = {}
+    for pr in ("weighted", "lexicographic"):
+        rows = random_edits(correlated_editors(space, res, ms, pr), ms, heads[is_val], hold, parts, base.face_mask,
+                            n_edits=n_edits, seed=DEV_SEED, progress_every=0)
+        for k, v in rows.items():
+            out[f"{k}, {pr}"] = {**summarise(v), "misses": [r["measurement"] for r in v if r["error"] > 0.1],
+                                 "median_propagated_std": float(np.median([r["propagated_std"] for r in v])),
+                                 "p95_propagated_std": float(np.percentile([r["propagated_std"] for r in v], 95))}
+    log.info("correlated dev: %s", {k: (v["p95_error"], len(v["misses"])) for k, v in out.items()})
+    return {"edits": n_edits, "summary": out, "cpu_seconds": time.process_time() - t}
+
+
+def correlated_rerun(gname, sampler, seed, base, parts, ms, n, n_val, n_edits, settings: dict, prev: dict) -> dict:
+    """Rerun the correlated editors (and ours local, for the paired shares) of one report group on
+    the same edits; replace their rows of ``prev`` (the group's measure.json entry)."""
+    t0 = time.perf_counter()
+    heads, is_val, model = group_data(sampler, n, n_val, seed, base, parts)
+    space = PartSubspace(model)
+    res = bind_measurements(space, ms, base, heads[~is_val], heads[is_val], settings["min_r2"], settings["tol"],
+                            settings["pool"])
+    hold = res.selection["selected"]
+    eds = {"ours local": FaceEditor(space, ms, res.binding, hold=hold), **correlated_editors(space, res, ms, "lexicographic")}
+    rows = random_edits(eds, ms, heads[is_val], hold, parts, base.face_mask, n_edits=n_edits, seed=seed)
+    summary = {k: summarise(v) for k, v in rows.items()}
+    same = abs(summary["ours local"]["median_error"] - prev["summary"]["ours local"]["median_error"]) < 1e-9
+    log.info("%s: ours local reproduces the committed run: %s", gname, same)
+    for k in eds:
+        if k != "ours local":
+            prev["summary"][k] = summary[k]
+    if "paired" in prev:
+        prev["paired"].update({k: v for k, v in paired(rows).items()})
+    o = summary["ours local"]
+    prev["correlated_rerun"] = {"ours_local_reproduced": bool(same), "wall_seconds": time.perf_counter() - t0,
+                                "loadavg_1min": os.getloadavg()[0], "ours_local_median_s": o["median_seconds"],
+                                "ours_local_p95_s": o["p95_seconds"]}
+    return prev
+
+
 def run_group(gname, sampler, seed, base, parts, ms, n, n_val, n_edits, settings: dict) -> tuple[dict, dict]:
     t = time.perf_counter()
     heads, is_val, model = group_data(sampler, n, n_val, seed, base, parts)
@@ -203,6 +258,24 @@ def markdown(res: dict) -> str:
          f"{res.get('cpu_seconds', float('nan')):.0f} s CPU (nice 19).", ""]
     if res.get("note"):
         L += [f"**Note.** {res['note']}", ""]
+    cd = res.get("correlated_dev")
+    if cd:
+        L += [f"## Correlated edits (eq. 4.11), the request first: DEV_SEED {DEV_SEED} \"global modes\" group, "
+              f"{cd['edits']} random edits ({cd['cpu_seconds']:.0f} s CPU)", "",
+              "'weighted' = the previous solver (every Gauss-Newton step on the request, the propagated and the held "
+              "targets together, eq. E); 'lexicographic' = eq. E once, then restoration steps onto the request with the "
+              "least change of the propagated and held measurements (eq. R, pipeline/measure/edit.py). Misses = edits "
+              "with |achieved - prescribed| > 0.1; propagated = per edit, the median |m_j - (m_j0 + Cor_jk df_k)| / s_j "
+              "over its propagated measurements.", "",
+              "| editor, solver | median error | p95 | within 0.1 | misses | propagated (std) median / p95 | "
+              "drift held (std) | median s/edit |", "|---|---|---|---|---|---|---|---|"]
+        for k, x in cd["summary"].items():
+            L.append(f"| {k} | {x['median_error']:.5f} | {x['p95_error']:.4f} | {100 * x['within_0.1']:.1f} % | "
+                     f"{len(x['misses'])} ({', '.join(sorted(set(x['misses'])))}) | {x['median_propagated_std']:.3f} / "
+                     f"{x['p95_propagated_std']:.3f} | {x['median_drift_held_std']:.3f} | {x['median_seconds']:.3f} |")
+        if res.get("correlated_note"):
+            L += ["", res["correlated_note"]]
+        L += [""]
     dd = res.get("dev_diagnosis")
     if dd and "slopes" in dd:
         sm, sl = dd["summary"], dd["slopes"]
@@ -324,6 +397,9 @@ def main() -> int:
     ap.add_argument("--dev-edits", type=int, default=150,
                     help="random edits of the DEV_SEED step-by-step diagnosis (0: keep the committed one)")
     ap.add_argument("--dev-only", action="store_true", help="only the DEV_SEED diagnosis, into measure.json/md")
+    ap.add_argument("--correlated-only", action="store_true",
+                    help="the correlated solver on DEV_SEED (both solvers) and the correlated rows of every report group "
+                         "(same edits), into measure.json/md; the other rows stay")
     args = ap.parse_args()
     global ROWS_PATH
     ROWS_PATH = args.rows
@@ -367,6 +443,29 @@ def main() -> int:
         prev["dev_diagnosis"] = dev_diagnosis(base, parts, ms, n, n_val, args.dev_edits)
         write_json(prev_path, prev)
         write_text(OUT / "measure.md", markdown(prev))
+        return 0
+    if args.correlated_only:
+        import json
+
+        prev = json.loads(prev_path.read_text())
+        prev["correlated_dev"] = correlated_dev(base, parts, ms, n, n_val, args.dev_edits)
+        for g, sampler in GROUPS.items():
+            if args.only and g != args.only:
+                continue
+            prev["groups"][g] = correlated_rerun(g, sampler, REPORT_SEED, base, parts, ms, prev["n"], prev["n_val"],
+                                                 prev["edits"], prev["dev_variants"][prev["chosen_variant"]]["settings"],
+                                                 prev["groups"][g])
+        reruns = {g: v["correlated_rerun"] for g, v in prev["groups"].items() if "correlated_rerun" in v}
+        prev["correlated_note"] = (
+            "The correlated rows of the report tables below are from a rerun with this solver on the same edits "
+            "(ours local rerun beside them, its results identical to the committed run's; nice 19): " + "; ".join(
+                f"{g} {v['wall_seconds']:.0f} s wall, load {v['loadavg_1min']:.1f} at its end, ours local in that run "
+                f"{v['ours_local_median_s']:.3f} s median / {v['ours_local_p95_s']:.3f} s p95 per edit"
+                for g, v in reruns.items()) + ". The other rows are the committed run's; compare the correlated rows' "
+            "times with ours local of the same rerun, not with the other rows.")
+        write_json(prev_path, prev)
+        write_text(OUT / "measure.md", md := markdown(prev))
+        print(md)
         return 0
     if args.reuse_dev:
         import json

@@ -14,22 +14,26 @@ Correlation propagation (``correlate``, eq. 4.11): an edit df_k of f_k also asks
 measurement f_j of the same unit with |Cor_jk| >= ``min_correlation`` (Pearson, training heads)
 to change by Cor_jk df_k (soft, weight ``propagate_weight``), and moves their parts too.
 The request comes first (``priority="lexicographic"``, default): the first Gauss-Newton step
-solves the whole problem below (eq. E) at the start head; every later step is a restoration
-step (eq. R) that goes back onto the request's manifold m_S(w) = t_S with the least change of
-the propagated and held measurements and of the coefficients, within the bounds:
+solves the whole problem below (eq. E) at the start head; a later step solves eq. E again
+only if that at least halves the request's error (and not in the last ``max_steps`` step),
+otherwise it is a restoration step (eq. R) that goes back onto the request's manifold
+m_S(w) = t_S with the least change of the propagated and held measurements and of the
+coefficients, within the bounds (up to 2 restoration steps beyond ``max_steps`` while the
+request's error is above 0.1 ``tol``):
 
     (R)  min_dw  sum_{j in S} (rho (J_j dw - (t_j - m_j(w))) / s_j)^2 + sum_{j in P} (pi J_j dw / s_j)^2
                  + sum_{j in H} (lambda J_j dw / s_j)^2 + ||dw||^2,   |w + dw| <= max_sigma
 
-so the propagated targets are met to first order (as far as the request, the held
-measurements and the bounds leave room), the request exactly. The eq. 4.11 targets of 5-17
+so the request is met exactly and the propagated targets as far as the request, the held
+measurements and the bounds leave room (to first order after a restoration step). The eq. 4.11 targets of 5-17
 measurements conflict with each other and with the held ones, so eq. E's residual stays large;
 repeating eq. E at every step (``priority="weighted"``, the previous solver) overshoots on
 curved measurements: on the DEV_SEED "global modes" group 14 of 300 correlated edits missed
-their request by > 0.1 (chin_height 0.22 mm after step 1, 1.23 after step 2; p95 0.044), with
-eq. R after the first step none does (p95 0.0007; the propagated measurements' p95 distance to
-their targets 0.27 -> 0.45 std, median 0.004 -> 0.005). Without propagation (P empty) every
-step is eq. E, as before.
+their request by > 0.1 (chin_height 0.22 mm after step 1, 1.23 after step 2; p95 0.044, max
+1.8), this way none does (p95 0.0006, max 0.001; eq. R after every first step: max 0.028, but
+the propagated measurements' p95 distance to their targets 0.45 std, here 0.34, weighted 0.27).
+Hand-written (a prioritised Gauss-Newton); each step is scipy's bounded least squares. Without
+propagation (P empty) every step is eq. E, as before.
 
 The selected measurements that were neither asked for nor propagated (H) are held at their
 values; the change of coefficients is the smallest one that does all this, within the
@@ -303,15 +307,22 @@ class FaceEditor:
         if self.method != "binding":
             # Gauss-Newton on the linearised blended head: dm/dw = dm/dP (analytic,
             # MeasurementSet.jacobian_points) . dP/dw (the blend's landmark rows, linear)
-            for gn in range(self.max_steps):
+            lexicographic = bool(P) and self.priority == "lexicographic"
+            for gn in range(self.max_steps + (2 if lexicographic else 0)):   # up to 2 more restorations
                 if steps[-1] < 0.1 * self.tol:
                     break
                 if not np.array_equal(w, w0):
                     Jm = self.jacobian_at(Pw)
-                if P and self.priority == "lexicographic" and gn > 0:
-                    # restoration (eq. R): back onto m_S(w) = t_S with the least change of the
-                    # propagated and held measurements (their rows, right-hand side 0) and of w
-                    dw = self._solve(w, w, cols, S, t_S - m[S], P, np.zeros(len(P)), H, np.zeros(len(H)), Jm)
+                dw = None
+                if lexicographic and gn > 0:
+                    if gn < self.max_steps - 1:      # eq. E again while it contracts the request's error
+                        dw = solve(w, m, Jm)
+                        if err(self.ms.evaluate_points(self._points(P0, w + dw, w0))) > 0.5 * steps[-1]:
+                            dw = None
+                    if dw is None:
+                        # restoration (eq. R): back onto m_S(w) = t_S with the least change of the
+                        # propagated and held measurements (their rows, right-hand side 0) and of w
+                        dw = self._solve(w, w, cols, S, t_S - m[S], P, np.zeros(len(P)), H, np.zeros(len(H)), Jm)
                 else:
                     dw = solve(w, m, Jm)
                 w = w + dw
