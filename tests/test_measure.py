@@ -80,12 +80,12 @@ def test_jacobian_matches_analytic_distance(base, ms):
     j = ms.index("mouth_width")
     a, b = ms.measurements[j].points
     u = (P[a] - P[b]) / np.linalg.norm(P[a] - P[b])
-    assert np.allclose(J[j, a], u, atol=1e-6) and np.allclose(J[j, b], -u, atol=1e-6)
+    assert np.allclose(J[j, a], u, atol=1e-12) and np.allclose(J[j, b], -u, atol=1e-12)   # closed form
     assert np.abs(np.delete(J[j], [a, b], axis=0)).max() < 1e-9
     # every type (distance, arc, angle, inclination, index) against central differences on a perturbed head
     Q = P + np.random.default_rng(0).normal(0.0, 1.0, P.shape)
     assert {m.type for m in ms.measurements} == {"distance", "arc", "angle", "inclination", "index"}
-    assert np.abs(ms.jacobian_points(Q) - ms.jacobian_points_fd(Q)).max() < 1e-6   # measured 5e-10
+    assert np.abs(ms.jacobian_points(Q) - ms.jacobian_points_fd(Q)).max() < 5e-9   # measured 5e-10 (central differences)
 
 
 def test_landmark_map_reproduces_part_shapes(data, ms):
