@@ -148,7 +148,12 @@ def keep_freed_memory() -> bool:
     except (OSError, AttributeError):
         return False
     M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3   # glibc malloc.h
-    return bool(mallopt(M_MMAP_THRESHOLD, HEAP_MMAP_THRESHOLD)) and bool(mallopt(M_TRIM_THRESHOLD, HEAP_TRIM_THRESHOLD))
+    # each setting on its own: a glibc that caps M_MMAP_THRESHOLD (32 MiB up to 2.34) refuses it
+    ok_mmap = bool(mallopt(M_MMAP_THRESHOLD, HEAP_MMAP_THRESHOLD))
+    ok_trim = bool(mallopt(M_TRIM_THRESHOLD, HEAP_TRIM_THRESHOLD))
+    log.info("clean: heap reuse: mmap threshold %s, trim threshold %s", "set" if ok_mmap else "refused by the C library",
+             "set" if ok_trim else "refused by the C library")
+    return ok_mmap and ok_trim
 
 
 def release_freed_memory() -> None:
@@ -174,7 +179,8 @@ def _run(args) -> int:
 
     from .repair import CleanParams
 
-    keep_freed_memory()
+    if args.reuse_heap:
+        keep_freed_memory()
 
     params = CleanParams(max_hole_mm=args.max_hole_mm, min_component_fraction=args.min_component_fraction,
                          unit=args.unit, multiple_heads=args.multiple_heads)
@@ -212,6 +218,10 @@ def register(sub) -> None:
                         "or keep the largest with a warning in the record")
     p.add_argument("--min-component-fraction", type=float, default=0.1,
                    help="remove components whose size is below this fraction of the largest")
+    p.add_argument("--reuse-heap", action="store_true",
+                   help="let malloc reuse freed memory for the repair's large arrays: at 5 M vertices ~40 %% less "
+                        "CPU (system time 104 -> 24 s) but peak memory 5.3 GB instead of 4.1 GB "
+                        "(reports/bench/scale.md); off by default, so the memory a job requests holds")
     p.add_argument("--working-max-vertices", type=int, default=None,
                    help="above this many clean vertices also write a decimated working copy for landmarks and "
                         "wrap (default 500000; 0: never); the texture bake reads the full-resolution mesh")
