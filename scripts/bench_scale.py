@@ -556,7 +556,7 @@ PROFILE_NOTES = """## What changed in clean, and why (session 8)
   CPU / 3924 MB in this run. Left: the write and working-copy phase (~45 s CPU, the peak): write the PLY from
   the arrays without trimesh, decimate from the arrays, and find what the heap keeps there.
 * Issue 16: `geometry.topology` has no edge topology; its `components(vertex_adjacency(F))` gives the
-  same labels as `repair.vertex_components` but at 2 M vertices 5.52 s / 499 MB traced against 1.09 s /
+  same labels as `geometry.topology.vertex_components` (was `repair.vertex_components`) but at 2 M vertices 5.52 s / 499 MB traced against 1.09 s /
   251 MB, and `boundary_loops` (a Python walk over every face) 15.2 s at 1 M against 2.8 s for
   `repair.boundary_loop_stats`: clean keeps its own (one place each, in `clean/repair.py`).
 """

@@ -11,7 +11,7 @@ components first and applies the ``multiple_heads`` policy:
 * ``"largest"``: keep the component with the largest surface area, drop the others, and record
   a warning (status metrics ``warnings``, the cleaning report).
 
-Components come from ``repair.vertex_components`` (``scipy.sparse.csgraph`` on the vertex graph,
+Components come from ``geometry.topology.vertex_components`` (``scipy.sparse.csgraph`` on the vertex graph,
 linear time; the mesh is repaired first, so vertex and edge connectivity agree).
 """
 from __future__ import annotations
@@ -43,7 +43,8 @@ def head_components(V: np.ndarray, F: np.ndarray, min_extent_mm: float = 120.0,
     scan is ~150-250 mm across) and area >= ``min_area_fraction`` of the largest component's
     (junk and detached ears or hair are far smaller). ``V`` in mm; ``components``: the
     ``vertex_components`` of ``F`` when the caller has them."""
-    from .repair import _face_areas, vertex_components
+    from ..geometry.topology import vertex_components
+    from .repair import _face_areas
 
     V, F = np.asarray(V, float), np.asarray(F)
     if len(F) == 0:

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry.topology import vertex_components
+
 log = logging.getLogger("scan3dmm.clean")
 
 DEFECTS = ["duplicate_vertices", "duplicate_faces", "degenerate_faces", "non_manifold_edges",
@@ -78,24 +80,6 @@ def _unique_rows(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     inv = np.empty(len(X), np.int64)
     inv[order] = np.cumsum(new) - 1
     return order[new], inv
-
-
-def vertex_components(F: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
-    """Connected components of the vertex graph of the faces (``scipy.sparse.csgraph``, linear
-    time): ``(count, label per vertex)``; unreferenced vertices are components of their own.
-    Faces joined only through a vertex fall in one component (the same as joined through an edge
-    once non-manifold vertices are split or removed). Two edges per face, (v0, v1) and (v1, v2),
-    connect its three corners: a third fewer graph entries than all three, the same components
-    (scipy numbers them by their lowest vertex, whatever the edges)."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    F = _index_array(F)
-    rows = np.concatenate([F[:, 0], F[:, 1]])
-    cols = np.concatenate([F[:, 1], F[:, 2]])
-    A = sp.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n_vertices, n_vertices)).tocsr()
-    del rows, cols
-    return connected_components(A, directed=False)
 
 
 def component_bounds(label: np.ndarray, X: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:

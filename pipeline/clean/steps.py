@@ -256,7 +256,8 @@ def remove_non_manifold(mesh: ScanArrays, passes: int = 5) -> tuple[int, dict | 
 def remove_small_components(mesh: ScanArrays, min_component_fraction: float) -> int:
     """Remove the components (vertex graph) whose bounding-box diagonal is below
     ``min_component_fraction`` of the largest component's. Returns the number removed."""
-    from .repair import component_bounds, vertex_components
+    from ..geometry.topology import vertex_components
+    from .repair import component_bounds
 
     if len(mesh.F) == 0:
         return 0

@@ -21,8 +21,8 @@ FULL_HEAD_MM = (170.0, 450.0)   # a whole head with some neck
 
 def scan_size(vertices: np.ndarray, faces: np.ndarray | None = None) -> float:
     """Largest extent of the largest connected component (oriented bounding box); components by
-    ``repair.vertex_components`` (sparse connected components, linear time)."""
-    from .repair import vertex_components
+    ``geometry.topology.vertex_components`` (sparse connected components, linear time)."""
+    from ..geometry.topology import vertex_components
 
     V = np.asarray(vertices, float)
     if faces is not None and len(faces):

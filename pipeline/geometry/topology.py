@@ -1,6 +1,8 @@
 """Mesh topology and connectivity (numpy / scipy.sparse in and out): vertex adjacency, the
 length-weighted edge graph, boundary edges and ordered boundary loops, connected components,
-one-ring growth and hop distances, vertex normals (area- or angle-weighted)."""
+one-ring growth and hop distances, vertex normals (area- or angle-weighted).
+The clean stage's incremental edge arrays (sorted once, updated through its repair steps) stay
+in ``clean.repair``: they serve that loop only."""
 from __future__ import annotations
 
 import numpy as np
@@ -100,6 +102,25 @@ def components(adj: sp.spmatrix, sel: np.ndarray | None = None) -> np.ndarray:
     out = np.full(n, -1)
     out[idx] = lab
     return out
+
+
+def vertex_components(F: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
+    """Connected components of the vertex graph of the faces (``scipy.sparse.csgraph``, linear
+    time): ``(count, label per vertex)``; unreferenced vertices are components of their own.
+    Faces joined only through a vertex fall in one component (the same as joined through an edge
+    once non-manifold vertices are split or removed). Two edges per face, (v0, v1) and (v1, v2),
+    connect its three corners: a third fewer graph entries than all three, the same components
+    (scipy numbers them by their lowest vertex, whatever the edges)."""
+    from scipy.sparse.csgraph import connected_components
+
+    F = np.asarray(F)
+    if F.dtype.kind not in "iu":
+        F = F.astype(np.int64)   # int32 faces stay int32 (half the memory at 10 M faces)
+    rows = np.concatenate([F[:, 0], F[:, 1]])
+    cols = np.concatenate([F[:, 1], F[:, 2]])
+    A = sp.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n_vertices, n_vertices)).tocsr()
+    del rows, cols
+    return connected_components(A, directed=False)
 
 
 def grow(adj: sp.spmatrix, mask: np.ndarray) -> np.ndarray:
