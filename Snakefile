@@ -1,6 +1,7 @@
 # scan3dmm workflow: raw head scans -> cleaned -> landmarked -> wrapped -> part-based 3DMM,
 # plus rig transfer and ILSCM map editing. Rules are thin: each calls a `scan3dmm` subcommand.
-# Run:  snakemake --cores 2 --keep-going            (demo build, config/config.yaml)
+# Run:  snakemake --cores 2 --keep-going --scheduler greedy   (demo build, config/config.yaml;
+#       greedy: the default ILP scheduler cost ~450 s CPU of a 40-scan build)
 #       snakemake --cores 2 --configfile my.yaml    (your scans: input.manifest or input.folder)
 import glob
 from snakemake.utils import validate
