@@ -153,7 +153,12 @@ def keep_freed_memory() -> bool:
     ok_trim = bool(mallopt(M_TRIM_THRESHOLD, HEAP_TRIM_THRESHOLD))
     log.info("clean: heap reuse: mmap threshold %s, trim threshold %s", "set" if ok_mmap else "refused by the C library",
              "set" if ok_trim else "refused by the C library")
+    global _HEAP_REUSE
+    _HEAP_REUSE = ok_mmap or ok_trim
     return ok_mmap and ok_trim
+
+
+_HEAP_REUSE = False   # set by keep_freed_memory: what release_freed_memory has to undo
 
 
 def release_freed_memory() -> None:
@@ -161,7 +166,13 @@ def release_freed_memory() -> None:
     glibc's default thresholds again (128 kB: large blocks ``mmap``ed, freed ones returned), so the
     memory ``keep_freed_memory`` kept for the repair's temporaries is not held under the write and
     the decimation's own allocations (with the reuse settings left on, the 5 M probe peaked at
-    6.2-6.7 GB in the working-copy phase against 2.9 GB in the repair). A no-op without glibc."""
+    6.2-6.7 GB in the working-copy phase against 2.9 GB in the repair). A no-op without glibc and
+    when ``keep_freed_memory`` did not run (the default): setting the thresholds explicitly would
+    turn off glibc's own adaptive mmap threshold for the write."""
+    global _HEAP_REUSE
+    if not _HEAP_REUSE:
+        return
+    _HEAP_REUSE = False
     import ctypes
     import ctypes.util
 
