@@ -112,11 +112,16 @@ start() {
   install_missing
   $SUDO mkdir -p "$DIR"
   if alive "$DIR/slurmctld.pid" && alive "$DIR/slurmd.pid" && [ "$(node_state)" = idle -o "$(node_state)" = mix -o "$(node_state)" = alloc ]; then
-    say "already up ($DIR): $(sinfo -h -o '%P %a %D %t %c')"; return
+    say "already up ($DIR): $(sinfo -h -o '%P %a %D %t %c')"
+    # another run's jobs on the one node make this run's jobs wait behind them
+    [ -z "$(squeue -h -o %i 2>/dev/null)" ] || say "warning: the node already runs or queues jobs: $(squeue -h -o '%i %j %T' | head -5 | tr '\n' ';')"
+    return
   fi
   write_conf
   start_munge
-  alive "$DIR/slurmctld.pid" || $SUDO slurmctld -f "$CONF"
+  # -c: start from a clean state: jobs a stopped or killed earlier run left queued would come back
+  # and hold the node (a CI run beside an earlier one once found the node allocated and timed out)
+  alive "$DIR/slurmctld.pid" || $SUDO slurmctld -c -f "$CONF"
   alive "$DIR/slurmd.pid" || $SUDO slurmd -f "$CONF" -N "$NODE"
   local st=""
   for i in $(seq $((WAIT_S * 2))); do

@@ -10,7 +10,6 @@ the two workers can run them side by side). The session fixtures that make
 data (``demo_dir``, ``demo_build``) are made once for all workers, under a file lock."""
 from __future__ import annotations
 
-import contextlib
 import fcntl
 import json
 import os
@@ -47,19 +46,33 @@ def _shared_root(tmp_path_factory) -> Path:
     return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
 
 
-@contextlib.contextmanager
-def _once(tmp_path_factory, name: str):
-    """Yield (folder, done-marker) under an exclusive lock, so the first worker to arrive makes the
-    data and the others wait for it and reuse it; the marker records the outcome (a failed build
-    fails every worker with the same message, without a second attempt)."""
+def _made_once(tmp_path_factory, name: str, make) -> Path:
+    """``make(folder)`` run once for all workers of this run, under an exclusive lock: the first
+    worker to arrive makes the data, the others wait for it and reuse it. The outcome is recorded
+    (``folder/.made.json``), so a failed or timed-out make fails every waiting worker at once
+    with the same message instead of being attempted a second time. ``make`` raises on failure."""
     root = _shared_root(tmp_path_factory)
     folder = root / name
+    made = folder / ".made.json"
     with open(root / f"{name}.lock", "w") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
         try:
-            yield folder, folder / ".made.json"
+            if not made.exists():
+                folder.mkdir(parents=True, exist_ok=True)
+                rec = {"ok": False, "error": "interrupted"}
+                try:
+                    make(folder)
+                    rec = {"ok": True, "error": ""}
+                except BaseException as exc:   # recorded, then raised for this worker
+                    rec = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+                    raise
+                finally:
+                    made.write_text(json.dumps(rec))
+            rec = json.loads(made.read_text())
         finally:
             fcntl.flock(fh, fcntl.LOCK_UN)
+    assert rec["ok"], f"{name} was not made: {rec['error']}"
+    return folder
 
 
 @pytest.fixture(scope="session")
@@ -84,24 +97,13 @@ def demo_dir(tmp_path_factory):
     from pipeline.data.cli import write_manifest, write_scan
     from pipeline.data.synth import SynthConfig
 
-    with _once(tmp_path_factory, "demo") as (out, made):
-        if not made.exists():
-            out.mkdir(parents=True, exist_ok=True)
-            rec = {"ok": False, "error": "interrupted"}
-            try:
-                cfg = SynthConfig()  # the demo defaults
-                for i in range(3):
-                    write_scan(i, out, seed=7, n_scans=3, cfg=cfg)
-                write_manifest(out, 3)
-                rec = {"ok": True}
-            except Exception as exc:  # recorded, so a waiting worker fails at once instead of redoing it
-                rec = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-                raise
-            finally:
-                made.write_text(json.dumps(rec))
-        rec = json.loads(made.read_text())
-    assert rec["ok"], f"the shared demo scans were not made: {rec['error']}"
-    return out
+    def make(out: Path) -> None:
+        cfg = SynthConfig()  # the demo defaults
+        for i in range(3):
+            write_scan(i, out, seed=7, n_scans=3, cfg=cfg)
+        write_manifest(out, 3)
+
+    return _made_once(tmp_path_factory, "demo", make)
 
 
 @pytest.fixture(scope="session")
@@ -114,22 +116,18 @@ def demo_build(tmp_path_factory):
     import sys
 
     root = Path(__file__).resolve().parents[1]
-    with _once(tmp_path_factory, "demo_build") as (base, made):
-        out = base / "results"
-        if not made.exists():
-            base.mkdir(parents=True, exist_ok=True)
-            cfg = base / "config.yaml"
-            cfg.write_text(f"out: {out}\ninput:\n  demo:\n    n_scans: 6\n    seed: 0\n")
-            cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(root / "Snakefile"), "--directory", str(root),
-                   "--cores", "2", "--keep-going", "--configfile", str(cfg)]
-            rec = {"returncode": -1, "stderr": "interrupted"}
-            try:
-                r = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=1500)
-                rec = {"returncode": r.returncode, "stderr": r.stderr[-3000:]}
-            except subprocess.TimeoutExpired as exc:   # recorded: a waiting worker must not start a second build
-                rec = {"returncode": -1, "stderr": f"the demo build timed out after {exc.timeout:.0f} s"}
-            finally:
-                made.write_text(json.dumps(rec))
-        rec = json.loads(made.read_text())
-    assert rec["returncode"] == 0, rec["stderr"]
-    return out
+
+    def make(base: Path) -> None:
+        cfg = base / "config.yaml"
+        cfg.write_text(f"out: {base / 'results'}\ninput:\n  demo:\n    n_scans: 6\n    seed: 0\n")
+        # its own working folder (.snakemake: locks, metadata), like every test build
+        cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(root / "Snakefile"), "--directory", str(base),
+               "--cores", "2", "--keep-going", "--configfile", str(cfg)]
+        try:
+            r = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=1500)
+        except subprocess.TimeoutExpired as exc:
+            raise RuntimeError(f"the demo build timed out after {exc.timeout:.0f} s") from None
+        if r.returncode != 0:
+            raise RuntimeError(f"the demo build exited {r.returncode}:\n{r.stderr[-3000:]}")
+
+    return _made_once(tmp_path_factory, "demo_build", make) / "results"

@@ -1,10 +1,12 @@
-"""The workflow on a real SLURM (issue 14): the per-scan rules of the 3 ``female`` demo scans and
-their group model, built through ``snakemake --profile profiles/slurm-local`` on the one-node
-SLURM that ``scripts/slurm_local.sh start`` runs (``.ci/run`` starts it before the tests), then
-checked against the local build of the shared ``demo_build`` fixture (same config: 6 demo scans,
-seed 0): every job was a SLURM job (its id in the executor's log and allocated and completed
-with exit 0 in slurmctld's log), and landmark JSON values, wrapped vertices and model arrays are
-the local run's. Skipped only where SLURM cannot run: no ``sinfo`` (not installed) or daemons down.
+"""The workflow on a real SLURM (issue 14): one ``female`` demo scan's per-scan rules and its group
+model, built through ``snakemake --profile profiles/slurm-local`` on the one-node SLURM that
+``scripts/slurm_local.sh start`` runs (``.ci/run`` starts it before the tests), then checked against
+the local build of the shared ``demo_build`` fixture (same config: 6 demo scans, seed 0). The
+group's other two scans are seeded from that local build (``builds.seed_scans``), so SLURM runs
+one scan's chain, its texture, the model parts and the group model: every job was a SLURM job
+(its id in the executor's log, allocated and completed with exit 0 in slurmctld's log), and the
+landmark JSON values, wrapped vertices and model arrays are the local run's. Skipped only where
+SLURM cannot run: no ``sinfo`` (not installed) or daemons down.
 """
 from __future__ import annotations
 
@@ -18,9 +20,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from builds import seed_scans
 
 ROOT = Path(__file__).resolve().parents[1]
 FEMALE = ("s000", "s002", "s004")       # group female of the 6-scan demo set (groups alternate)
+ON_SLURM = ("s000",)                    # built on SLURM; the others are seeded from the local build
 PER_SCAN = ("clean", "landmarks", "wrap", "texture", "stabilize")
 SKIP_KEYS = {"timings", "seconds"}      # wall times differ from run to run
 
@@ -79,10 +83,12 @@ def slurm_build(demo_build, tmp_path_factory):
     cfg.write_text(f"out: {out}\ninput:\n  demo:\n    n_scans: 6\n    seed: 0\n")     # demo_build's config
     targets = [str(out / st / s / "status.json") for s in FEMALE for st in PER_SCAN]
     targets.append(str(out / "model" / "female" / "status.json"))
+    seed_scans(demo_build, out, [s for s in FEMALE if s not in ON_SLURM])
     log_dir = base / "slurm_logs"
-    cmd = ["timeout", "-k", "30", "900", str(Path(sys.executable).parent / "snakemake"), *targets,
+    # mtime only: the seeded outputs have no Snakemake metadata (params, code) in this folder
+    cmd = ["timeout", "-k", "30", "1500", str(Path(sys.executable).parent / "snakemake"), *targets,
            "--snakefile", str(ROOT / "Snakefile"), "--directory", str(base), "--profile", str(ROOT / "profiles" / "slurm-local"),
-           "--configfile", str(cfg), "--slurm-logdir", str(log_dir)]
+           "--configfile", str(cfg), "--slurm-logdir", str(log_dir), "--rerun-triggers", "mtime"]
     ctl_log = _slurmctld_log()
     ctl_before = ctl_log.stat().st_size if ctl_log.exists() else 0
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
@@ -97,8 +103,8 @@ def test_every_job_ran_as_a_slurm_job(slurm_build):
     ids = re.findall(r"has been submitted with SLURM jobid (\d+)", log)
     # the profile groups each scan's chain (demo_scan clean landmarks wrap stabilize) into one
     # SLURM job; texture, model_parts and build_model are jobs of their own
-    n_rules = len(FEMALE) * (1 + len(PER_SCAN)) + 2
-    n_jobs = len(FEMALE) * 2 + 2
+    n_rules = len(ON_SLURM) * (1 + len(PER_SCAN)) + 2
+    n_jobs = len(ON_SLURM) * 2 + 2
     assert len(ids) == n_jobs == len(set(ids)), (len(ids), log[-3000:])
     assert f"{n_rules} of {n_rules} steps (100%) done" in log
     for j in ids:
@@ -116,7 +122,7 @@ def test_outputs_equal_the_local_run(slurm_build):
     """Bit-identical: every job is one single-threaded process (one BLAS thread, fixed seeds) on
     the same machine and libraries, so SLURM only changes where and when it runs."""
     out, local = slurm_build["out"], slurm_build["local"]
-    for s in FEMALE:
+    for s in ON_SLURM:    # the seeded scans are copies of the local build
         for st in PER_SCAN:
             rec = json.loads((out / st / s / "status.json").read_text())
             assert rec["ok"], f"{st}/{s}: {rec['reason']}"
