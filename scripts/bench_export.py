@@ -239,6 +239,41 @@ def render_glb(glb: Path, png: Path) -> None:
     imageio.imwrite(png, np.concatenate(tiles, axis=1))
 
 
+def sliders_markdown(groups: list[dict], rows: list[dict]) -> list[str]:
+    """export_sliders.md's lines from the figures of ``bench_sliders`` (its JSON's groups and rows),
+    the comparison paragraph included: how many sliders move nothing, on how many the two
+    references' max distances agree within 10 %, and the largest refine / blend ratios."""
+    moving = [r for r in rows if max(r["pm2_refine_exact_max_mm"], r["pm2_blend_exact_max_mm"]) > 0]
+    still = [r["slider"] for r in rows if r not in moving]
+    close = [r for r in moving if abs(r["pm2_refine_exact_max_mm"] - r["pm2_blend_exact_max_mm"])
+             <= 0.1 * max(r["pm2_refine_exact_max_mm"], r["pm2_blend_exact_max_mm"])]
+    far = sorted(moving, key=lambda r: -r["pm2_refine_exact_max_mm"] / max(r["pm2_blend_exact_max_mm"], 1e-9))[:3]
+    summary = (f"What the two references measure: blend = how far the GLB's linear slider is from the model's own blended "
+               f"head at the same coefficients (the linearisation of the Laplacian blend, eq. 4.5); refine = from the "
+               f"blended head that meets the measurement exactly (also the measurement's own nonlinearity). Max vertex "
+               f"distances at +-2 std agree within 10 % on {len(close)} of the {len(moving)} sliders that move "
+               f"({len(still)} move nothing: {', '.join(still) or 'none'}); the largest refine / blend ratios: "
+               + "; ".join(f"{r['slider']} {r['pm2_refine_exact_max_mm']} vs {r['pm2_blend_exact_max_mm']} mm" for r in far)
+               + ". `exact=\"refine\"` stays available (`export.model_glb.slider_error`).")
+    md = ["# Model GLB slider error: exact reference refine (previous) vs blend (new)", "",
+          "Per selected measurement slider (default mode local), the linear slider mean + t d at t = +-1 / +-2 std "
+          "against the exact head: previous = the editor's refined edit to value + t (Broyden on the blended head, "
+          "~4.5 blends per step); new = the blended head at the slider's own coefficients t * dw (one blend per step). "
+          "CPU seconds of the figure for all sliders of a group, one process:", "",
+          "| group | sliders | refine s | blend s | ratio |", "|---|---|---|---|---|"] + [
+          f"| {g['group']} | {g['sliders']} | {g['refine_s']} | {g['blend_s']} | {g['ratio']} |" for g in groups] + [
+          "", summary, "", "Per slider at +-2 std (worse sign): max vertex distance (mm) and the exact head's measurement error "
+          "(unit of the measurement), refine vs blend; the linear head's own measurement error:", "",
+          "| group | slider | unit | std | max mm refine | max mm blend | rms mm refine | rms mm blend | "
+          "exact meas. err refine | exact meas. err blend | linear meas. err |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"] + [
+          f"| {r['group']} | {r['slider']} | {r['unit']} | {r['std']} | {r['pm2_refine_exact_max_mm']} | "
+          f"{r['pm2_blend_exact_max_mm']} | {r['pm2_refine_exact_rms_mm']} | {r['pm2_blend_exact_rms_mm']} | "
+          f"{r['pm2_refine_exact_measure_error']} | {r['pm2_blend_exact_measure_error']} | "
+          f"{r['linear_measure_error_pm2']} |" for r in rows]
+    return md
+
+
 def bench_sliders(pairs: list[str], out: Path) -> int:
     """The slider-error figure, refine (previous) vs blend (new), per group model (module docstring)."""
     from pipeline.core.io import write_json, write_text
@@ -271,22 +306,7 @@ def bench_sliders(pairs: list[str], out: Path) -> int:
                        "blend_s": round(secs["blend"], 2), "ratio": round(secs["refine"] / max(secs["blend"], 1e-9), 2)})
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "export_sliders.json", {"groups": groups, "rows": rows})
-    md = ["# Model GLB slider error: exact reference refine (previous) vs blend (new)", "",
-          "Per selected measurement slider (default mode local), the linear slider mean + t d at t = +-1 / +-2 std "
-          "against the exact head: previous = the editor's refined edit to value + t (Broyden on the blended head, "
-          "~4.5 blends per step); new = the blended head at the slider's own coefficients t * dw (one blend per step). "
-          "CPU seconds of the figure for all sliders of a group, one process:", "",
-          "| group | sliders | refine s | blend s | ratio |", "|---|---|---|---|---|"] + [
-          f"| {g['group']} | {g['sliders']} | {g['refine_s']} | {g['blend_s']} | {g['ratio']} |" for g in groups] + [
-          "", "Per slider at +-2 std (worse sign): max vertex distance (mm) and the exact head's measurement error "
-          "(unit of the measurement), refine vs blend; the linear head's own measurement error:", "",
-          "| group | slider | unit | std | max mm refine | max mm blend | rms mm refine | rms mm blend | "
-          "exact meas. err refine | exact meas. err blend | linear meas. err |",
-          "|---|---|---|---|---|---|---|---|---|---|---|"] + [
-          f"| {r['group']} | {r['slider']} | {r['unit']} | {r['std']} | {r['pm2_refine_exact_max_mm']} | "
-          f"{r['pm2_blend_exact_max_mm']} | {r['pm2_refine_exact_rms_mm']} | {r['pm2_blend_exact_rms_mm']} | "
-          f"{r['pm2_refine_exact_measure_error']} | {r['pm2_blend_exact_measure_error']} | "
-          f"{r['linear_measure_error_pm2']} |" for r in rows]
+    md = sliders_markdown(groups, rows)
     write_text(out / "export_sliders.md", "\n".join(md) + "\n")
     print("\n".join(md))
     return 0

@@ -42,6 +42,7 @@ from .gltf import Material, MeshNode, Primitive, split_by_uv, write_glb
 log = logging.getLogger("scan3dmm.model")
 MODES = (("local", False), ("global", False), ("local", True), ("global", True))
 ERROR_STEPS = (-2.0, -1.0, 1.0, 2.0)   # in standard deviations of the measurement
+DEAD_SLIDER_MM = 1e-3       # a slider moving no vertex by this much at 1 std is not exported (gltf delta_tol_mm)
 
 
 def mode_name(mode: str, correlate: bool) -> str:
@@ -111,11 +112,13 @@ def slider_error(editor, ms, name: str, direction: np.ndarray, mean_head: np.nda
 
 
 def measurement_targets(model, binding: str | Path, exact_error: str | bool = "blend"):
-    """(names, deltas (T, N, 3) mm, extras, modes, definitions of every measurement, errors) of the
-    measurement sliders (module docstring); mode variants the binding cannot serve are skipped."""
+    """(names, deltas (T, N, 3) mm, extras, modes, definitions of every measurement, errors, skipped)
+    of the measurement sliders (module docstring); mode variants the binding cannot serve are
+    skipped, and so are sliders that move no vertex by ``DEAD_SLIDER_MM`` at one standard
+    deviation (``skipped``: slider name -> why)."""
     from ..measure.api import bound_editor, edit_directions
 
-    names, deltas, extras, modes, errors = [], [], [], [], {}
+    names, deltas, extras, modes, errors, skipped = [], [], [], [], {}, {}
     first = None
     for mode, corr in MODES:
         try:
@@ -129,6 +132,13 @@ def measurement_targets(model, binding: str | Path, exact_error: str | bool = "b
         first = first or (d, ms)
         for i, n in enumerate(d["names"]):
             std = float(d["std"][i])
+            if np.abs(d["directions"][i]).max() * std < DEAD_SLIDER_MM:
+                # e.g. a measurement whose parts have no eigenvectors: a slider a game could not move
+                why = (f"moves no vertex by {DEAD_SLIDER_MM} mm at 1 std (parts "
+                       f"{'+'.join(d['parts_moved'][i]) or 'none'}): not exported")
+                skipped[f"{n}@{mname}"] = why
+                log.warning("export: slider %s@%s %s", n, mname, why)
+                continue
             err = slider_error(ed, ms, n, d["directions"][i].astype(float), d["mean_head"], float(d["value_at_mean"][i]),
                                std, exact_error if mname == "local" else False, d["coefficients"][i])
             errors[f"{n}@{mname}"] = err
@@ -141,9 +151,9 @@ def measurement_targets(model, binding: str | Path, exact_error: str | bool = "b
                            "error": err})
         log.info("export: %d measurement sliders (%s)", len(d["names"]), mname)
     if first is None:
-        return [], np.zeros((0,) + model.generate(None).vertices.shape), [], [], None, {}
+        return [], np.zeros((0,) + model.generate(None).vertices.shape), [], [], None, {}, {}
     d, ms = first
-    return names, np.asarray(deltas, float), extras, modes, (ms, d), errors
+    return names, np.asarray(deltas, float), extras, modes, (ms, d), errors, skipped
 
 
 def measurement_definitions(ms, sel: dict, mean_head: np.ndarray, first_vertex: np.ndarray) -> dict:
@@ -200,7 +210,9 @@ def export_gltf(model, path: str | Path, uv: np.ndarray | None = None, faces_uv:
     if why and metrics is not None:
         metrics["sliders_missing"] = why
     if binding is not None:
-        mnames, mdeltas, mextras, modes, first, errors = measurement_targets(model, binding, exact_error)
+        mnames, mdeltas, mextras, modes, first, errors, skipped = measurement_targets(model, binding, exact_error)
+        if metrics is not None and skipped:
+            metrics["sliders_skipped"] = skipped
         if len(mnames):
             names, extras = names + mnames, extras + mextras
             deltas = np.concatenate([deltas, mdeltas]) if len(deltas) else mdeltas

@@ -297,7 +297,6 @@ class DeformationTransfer:
         if not ids:
             return None, holes, g1
         self.contact_hole_ = np.concatenate([np.full(len(i), h) for i, h in zip(ids, holes)])
-        self.contact_upper_ = np.concatenate([np.arange(len(i)) < len(self.lines_[h][0]) for i, h in zip(ids, holes)])
         ids, coef = np.concatenate(ids), np.concatenate(coef)
         k = len(ids)
         C = sp.csr_matrix((coef.ravel(), (np.repeat(np.arange(k), 3), ids.ravel())),
@@ -349,10 +348,19 @@ class DeformationTransfer:
         x[fi] = np.asarray(_factor(M.tocsc())(np.asarray(rhs)))
         return x
 
+    def reference_normals(self, Q: np.ndarray) -> np.ndarray:
+        """(F, 3) the target's neutral normals taken by the source's gradients: Q_j^-T n_j, the
+        direction ``inverted_triangles`` tests against. Kept for the last ``Q`` (one shape's
+        ``untangle`` and ``inject`` test the same Q up to ~20 times)."""
+        key = getattr(self, "_n0_key_", None)
+        if key is None or key[0] is not Q:
+            n0 = np.linalg.solve(np.transpose(Q, (0, 2, 1)), self.target_normals_[..., None])[..., 0]
+            self._n0_key_ = (Q, n0)
+        return self._n0_key_[1]
+
     def flipped(self, X: np.ndarray, Q: np.ndarray) -> np.ndarray:
         """Indices of the target's inverted triangles in shape X (``inverted_triangles``' test)."""
-        n0 = np.linalg.solve(np.transpose(Q, (0, 2, 1)), self.target_normals_[..., None])[..., 0]
-        return np.where((n0 * face_normals(X, self.faces_)).sum(1) < 0)[0]
+        return np.where((self.reference_normals(Q) * face_normals(X, self.faces_)).sum(1) < 0)[0]
 
     def untangle(self, X: np.ndarray, Q: np.ndarray, c: np.ndarray, C=None, d=None, w: float = 0.0):
         """(shape, iterations, inverted before) of the flip-repair post-pass: while some triangles of X
@@ -408,8 +416,8 @@ class DeformationTransfer:
         bad = self.flipped(X, Q)
         if not len(bad):
             return X, 0, 0
-        u = np.linalg.solve(np.transpose(Q, (0, 2, 1)), self.target_normals_[..., None])[..., 0]
-        u /= np.linalg.norm(u, axis=1, keepdims=True) + 1e-30
+        u = self.reference_normals(Q)
+        u = u / (np.linalg.norm(u, axis=1, keepdims=True) + 1e-30)
         eps = self.inject_eps * np.linalg.norm(self.target_normals_, axis=1)
         X = np.array(X, float)
         n_bad, used = len(bad), 0
