@@ -153,12 +153,14 @@ def test_textured_scan_keeps_texture(tmp_path):
 
 
 def test_dense_scan_cleans_like_its_normal_size(cleaned, demo_dir, tmp_path):
-    """A demo scan densified to 0.3M vertices (10x the demo's; edges ~0.3 mm, so the hole size is
-    measured at the 1 mm scale, not along the raw edges), above a working-copy threshold of 150k
-    (500k by default: the same code, half the cost of a 0.6M probe) (conforming midpoint subdivision + sensor noise,
-    ``scripts/bench_scale.py``: its junk, holes, fins and duplicate vertices keep their size in mm)
-    cleans to the same quality as the normal-size scan: every defect class 0, no more components
-    or open holes than the normal-size clean keeps, the neck opening the same length."""
+    """A demo scan densified to 0.3M vertices (10x the demo's; edges ~0.3 mm) above a working-copy
+    threshold of 150k (500k by default: the same code, half the cost of a 0.6M probe) (conforming
+    midpoint subdivision + sensor noise, ``scripts/bench_scale.py``: its junk, holes, fins and
+    duplicate vertices keep their size in mm) is decimated first and repaired at the working
+    resolution (``clean.large``): the repaired working copy has the normal-size scan's quality
+    (every defect class 0, no more components or open holes than the normal-size clean keeps),
+    ``qa_before`` counts the raw scan at full resolution, and the full-resolution ``clean.ply``
+    the texture bake reads is kept: merged, no bad faces, no floating components."""
     import importlib.util
     from pathlib import Path
 
@@ -176,25 +178,36 @@ def test_dense_scan_cleans_like_its_normal_size(cleaned, demo_dir, tmp_path):
     assert st.ok, st.reason
     normal, after, before = st0.metrics["qa_after"], st.metrics["qa_after"], st.metrics["qa_before"]
     assert st.metrics["n_vertices_raw"] >= 300_000 and st.metrics["unit"] == "mm"
-    # the densified scan had the defects to remove...
+    # the densified scan had the defects to remove, counted at full resolution...
     assert before["floating_components"] >= st0.metrics["qa_before"]["floating_components"] - 1
     assert before["small_holes"] > 0 and before["duplicate_vertices"] > 0 and before["non_manifold_edges"] > 0
-    # ... and none is left: the same quality as at normal size
+    assert before["unreferenced_vertices"] == st0.metrics["qa_before"]["unreferenced_vertices"]
+    # ... and the repaired working copy has none left: the same quality as at normal size
+    assert st.metrics["qa_after_mesh"] == st.outputs["working"] == "working.ply"
     for k in DEFECT_CLASSES:
         assert after[k] == 0, (k, after[k])
     assert after["components"] <= normal["components"]
     assert after["holes"] <= normal["holes"]
-    assert after["largest_boundary_mm"] == pytest.approx(normal["largest_boundary_mm"], rel=0.05)
-    assert st.metrics["n_vertices"] > 0.95 * st.metrics["n_vertices_raw"]  # full resolution kept
-    # above the threshold the later stages get a working copy with the clean mesh's topology
+    # the neck opening's length along the edges: the copy's sampling is the normal scan's
+    assert after["largest_boundary_mm"] == pytest.approx(normal["largest_boundary_mm"], rel=0.1)
     wc = st.metrics["working_copy"]
-    assert st.outputs["working"] == "working.ply" and 120_000 <= wc["n_vertices"] <= 151_000
+    assert 120_000 <= wc["n_vertices"] <= 151_000
     work = load_mesh(tmp_path / "out" / "working.ply")
+    assert len(work.vertices) == wc["n_vertices"] and work.visual.kind == "vertex"
     q = count_defects(work.vertices, work.faces, max_hole_mm=60.0)
-    for k in ("non_manifold_edges", "non_manifold_vertices", "duplicate_faces", "floating_components",
-              "inconsistent_normals"):
+    for k in DEFECT_CLASSES:
         assert q[k] == 0, (k, q[k])
     assert q["components"] == after["components"] and q["holes"] == after["holes"]
+    # the full resolution is kept for the texture bake: merged, no bad faces, no junk
+    full = st.metrics["full_resolution"]
+    assert st.metrics["n_vertices"] == full["n_vertices"] == wc["n_vertices_full"] > 0.95 * st.metrics["n_vertices_raw"]
+    mesh = load_mesh(tmp_path / "out" / st.outputs["mesh"])
+    assert len(mesh.vertices) == full["n_vertices"] and mesh.visual.kind == "vertex"
+    qf = count_defects(mesh.vertices, mesh.faces, max_hole_mm=60.0)
+    for k in ("duplicate_vertices", "degenerate_faces", "duplicate_faces", "unreferenced_vertices",
+              "floating_components"):
+        assert qf[k] == 0, (k, qf[k])
+    assert qf["components"] == after["components"]
 
 
 def test_large_scan_gets_a_working_copy_and_the_texture_bakes_full_resolution(cleaned, demo_dir, tmp_path):
@@ -224,7 +237,11 @@ def test_large_scan_gets_a_working_copy_and_the_texture_bakes_full_resolution(cl
     st = clean_one(scan, str(tmp_path / "clean"), CleanParams(), working_max_vertices=30_000)
     assert st.ok and st.outputs["working"] == "working.ply"
     wc = st.metrics["working_copy"]
-    assert wc["n_vertices_full"] == st.metrics["n_vertices"] == small.metrics["n_vertices"]
+    # the full resolution: merged and without bad faces and junk, not repaired further (the
+    # copy is): the normal clean's vertices plus the few its non-manifold cuts dropped
+    assert wc["n_vertices_full"] == st.metrics["n_vertices"]
+    assert small.metrics["n_vertices"] <= st.metrics["n_vertices"] <= 1.01 * small.metrics["n_vertices"]
+    assert st.metrics["qa_before"] == small.metrics["qa_before"]     # the raw scan counted the same way
     assert 25_000 <= wc["n_vertices"] <= 31_000
     work = load_mesh(tmp_path / "clean" / "working.ply")
     assert len(work.vertices) == wc["n_vertices"] and work.visual.kind == "vertex"
@@ -233,7 +250,10 @@ def test_large_scan_gets_a_working_copy_and_the_texture_bakes_full_resolution(cl
               "floating_components", "inconsistent_normals"):
         assert q[k] == 0, (k, q[k])
     assert q["components"] == small.metrics["qa_after"]["components"]
-    assert q["holes"] == small.metrics["qa_after"]["holes"]
+    # no hole the normal clean closed is open; at 4x coarser than the scan a hole near the 60 mm
+    # limit can measure below it and be closed (measured: 4 holes against 5)
+    assert 0 < q["holes"] <= small.metrics["qa_after"]["holes"]
+    assert q["holes"] == st.metrics["qa_after"]["holes"]
     # the neck opening: its length along the edges shrinks with the sampling (the noise zigzag
     # is coarser; 757 vs 835 mm measured at 4x fewer vertices)
     assert q["largest_boundary_mm"] == pytest.approx(small.metrics["qa_after"]["largest_boundary_mm"], rel=0.2)

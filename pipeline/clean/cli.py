@@ -8,10 +8,12 @@ cleaned grey and the record says so). SCAN is a mesh file or a demo-data ``statu
 A textured scan keeps one texture: several materials' images are packed into one atlas
 (``core.colour.pack_atlas``) and written as ``clean.png`` or ``clean.jpg`` beside ``clean.obj``,
 referenced by ``clean.mtl``.
-A clean mesh above ``--working-max-vertices`` (default 500000) also gets ``DIR/working.ply``, a
-decimated manifold copy (quadric edge collapse, ``pipeline.clean.working``) that the landmark and
-wrap stages read; the texture bake reads the full-resolution mesh (``outputs.working``,
-``metrics.working_copy`` in the record).
+A scan above ``--working-max-vertices`` (default 500000) is decimated first and repaired at that
+resolution (``pipeline.clean.large``): ``DIR/working.ply``, the repaired copy (quadric edge
+collapse, ``pipeline.clean.working``) that the landmark and wrap stages read and whose defect
+counts ``qa_after`` records, beside the full-resolution ``clean.ply`` the texture bake reads
+(merged, bad faces and floating components removed; ``outputs.working``, ``metrics.working_copy``,
+``metrics.full_resolution`` in the record).
 """
 from __future__ import annotations
 
@@ -40,12 +42,13 @@ def resolve_input(path: str | Path) -> tuple[Path, str]:
 
 def clean_one(scan: str, out: str, params, record_failure: bool = False, scan_id: str | None = None,
               working_max_vertices: int | None = None):
-    """Clean ``scan`` into ``out``; a clean mesh above ``working_max_vertices`` (default
-    ``working.WORKING_MAX_VERTICES``; 0: never) also gets the decimated working copy the landmark
-    and wrap stages read (``working.py``), recorded as ``outputs["working"]`` and
-    ``metrics["working_copy"]``."""
+    """Clean ``scan`` into ``out``; a scan above ``working_max_vertices`` vertices (default
+    ``working.WORKING_MAX_VERTICES``; 0: never) is decimated first and repaired at that resolution
+    (``large.clean_large_scan``): the working copy the landmark and wrap stages read
+    (``outputs["working"]``, ``metrics["working_copy"]``) beside the full-resolution mesh the
+    texture bake reads (``outputs["mesh"]``, ``metrics["full_resolution"]``)."""
     from ..core.io import save_mesh
-    from .repair import clean_scan, mesh_of
+    from .repair import clean_arrays, mesh_of, read_scan
     from .working import WORKING_MAX_VERTICES
 
     out = Path(out)
@@ -54,11 +57,18 @@ def clean_one(scan: str, out: str, params, record_failure: bool = False, scan_id
     def work(st):
         src, sid = resolve_input(scan)
         st.scan = scan_id or sid
-        mesh, info, colour = clean_scan(str(src), params)
+        arrays, colour, meta = read_scan(str(src))
+        working = None
+        if limit and len(arrays.V) > limit:   # decimate first, repair the working copy (large.py)
+            from .large import clean_large_scan
+
+            arrays, working, info, colour = clean_large_scan(arrays, colour, meta, str(src), params, limit)
+        else:
+            arrays, info, colour = clean_arrays(arrays, colour, meta, str(src), params)
         textured = info["has_texture"]
         name = "clean.obj" if textured else "clean.ply"
-        full = mesh_of(mesh, colour)
-        del mesh
+        full = mesh_of(arrays, colour)
+        del arrays
         release_freed_memory()
         save_mesh(full, out / name)
         for w in info["warnings"]:
@@ -67,16 +77,15 @@ def clean_one(scan: str, out: str, params, record_failure: bool = False, scan_id
         info["source"] = str(src)
         st.metrics = info
         shown = full
-        if limit and len(full.vertices) > limit:
-            from .working import working_copy
-
-            shown, info["working_copy"] = working_copy(full, limit, params.max_hole_mm)
+        if working is not None:
+            del full
+            shown = mesh_of(working, {"kind": "vertex" if working.vc is not None else None, "image": None})
+            del working
             save_mesh(shown, out / info["working_copy"]["file"])
             st.outputs["working"] = info["working_copy"]["file"]
-            log.info("%s: %d vertices: landmarks and wrap read a working copy of %d vertices (%s), the "
-                     "texture bake the full-resolution mesh", st.scan, len(full.vertices),
+            log.info("%s: %d vertices: landmarks and wrap read the repaired working copy of %d vertices (%s), the "
+                     "texture bake the full-resolution mesh", st.scan, info["n_vertices"],
                      info["working_copy"]["n_vertices"], info["working_copy"]["file"])
-        del full
         try:
             write_bytes(out / "thumbnail.png", _thumbnail(_thumbnail_mesh(shown)))
         except Exception as exc:  # noqa: BLE001 - a missing picture must not fail the scan
@@ -234,8 +243,9 @@ def register(sub) -> None:
                         "CPU (system time 104 -> 24 s) but peak memory 5.3 GB instead of 4.1 GB "
                         "(reports/bench/scale.md); off by default, so the memory a job requests holds")
     p.add_argument("--working-max-vertices", type=int, default=None,
-                   help="above this many clean vertices also write a decimated working copy for landmarks and "
-                        "wrap (default 500000; 0: never); the texture bake reads the full-resolution mesh")
+                   help="above this many scan vertices decimate first and repair the decimated working copy that "
+                        "landmarks and wrap read (default 500000; 0: never); the texture bake reads the "
+                        "full-resolution mesh (merged, bad faces and floating components removed)")
     p.set_defaults(func=_run)
     r = add_common(sub.add_parser("clean-report", help="HTML cleaning report from clean status.json files"))
     r.add_argument("statuses", nargs="+", metavar="STATUS")

@@ -373,13 +373,20 @@ def clean_scan(path: str, params: CleanParams | None = None):
 
     The scan is read once, by ``core.io.load_mesh`` (every form: OBJ+MTL with map options and
     several materials, PLY uchar/float colours, glTF textures / COLOR_0), and repaired on its
-    arrays (``steps``): one copy of the mesh, no conversion to another library's mesh.
+    arrays (``steps``): one copy of the mesh, no conversion to another library's mesh. A scan
+    above the working-copy threshold takes ``large.clean_large_scan`` instead (``clean.cli``).
     """
-    from ..core.io import MeshError, load_mesh
-    from . import steps as S
-    from .units import FORCED_UNITS, detect_unit, unit_warning
-
     params = params or CleanParams()
+    mesh, colour, meta = read_scan(path)
+    return clean_arrays(mesh, colour, meta, path, params)
+
+
+def read_scan(path: str):
+    """The scan file read once (``core.io.load_mesh``, which validates and names the file) as
+    ``steps.ScanArrays``; returns ``(mesh, colour, metadata)``, the read timed as step ``read``."""
+    from ..core.io import load_mesh
+    from . import steps as S
+
     timing = S.ScanArrays(np.zeros((0, 3)), np.zeros((0, 3), np.int32))
     with S.step(timing, "read"):
         raw = load_mesh(path)  # validates: names the file and the problem
@@ -387,7 +394,15 @@ def clean_scan(path: str, params: CleanParams | None = None):
     mesh.steps = timing.steps
     meta = dict(raw.metadata)
     del raw
-    n_raw = (len(mesh.V), len(mesh.F))
+    return mesh, colour, meta
+
+
+def scan_unit(mesh, params: CleanParams, path: str) -> tuple[str, float, float, str | None]:
+    """``(unit, to_mm, size in file units, warning or None)``: the forced unit or the detected
+    one (``units.detect_unit``), timed as step ``unit``."""
+    from . import steps as S
+    from .units import FORCED_UNITS, detect_unit, unit_warning
+
     unit_note = None
     with S.step(mesh, "unit"):
         if params.unit:
@@ -399,10 +414,31 @@ def clean_scan(path: str, params: CleanParams | None = None):
             unit_note = unit_warning(size, unit)
             if unit_note:
                 log.warning("%s: %s", path, unit_note)
-    log.info("%s: %d vertices, %d faces, unit %s (size %.3g -> %.0f mm)", path, n_raw[0], n_raw[1], unit, size,
+    log.info("%s: %d vertices, %d faces, unit %s (size %.3g -> %.0f mm)", path, len(mesh.V), len(mesh.F), unit, size,
              size * to_mm)
+    return unit, to_mm, size, unit_note
+
+
+def clean_arrays(mesh, colour: dict, meta: dict, path: str, params: CleanParams):
+    """``clean_scan`` on a scan already read (``read_scan``): unit, the repair (``repair_arrays``)
+    and the record; returns ``(mesh, info, colour)``."""
+    n_raw = (len(mesh.V), len(mesh.F))
+    unit, to_mm, size, unit_note = scan_unit(mesh, params, path)
     if to_mm != 1.0:
         mesh.V *= to_mm
+    before, after, head_warning = repair_arrays(mesh, params, path)
+    info = scan_info(mesh, colour, meta, params, n_raw, (unit, to_mm, size), before, after,
+                     [unit_note, head_warning])
+    return mesh, info, colour
+
+
+def repair_arrays(mesh, params: CleanParams, path: str) -> tuple[dict, dict, str | None]:
+    """Steps 1-7 of the module docstring on ``mesh`` (``steps.ScanArrays`` in mm, changed in
+    place), repeated until nothing is left to repair, then the several-heads policy and the
+    outward orientation. Returns ``(qa_before, qa_after, several-heads warning or None)``."""
+    from ..core.io import MeshError
+    from . import steps as S
+
     repair = True
     before = None
     for it in range(8):  # closing holes can create new small defects: repeat until clean
@@ -450,6 +486,16 @@ def clean_scan(path: str, params: CleanParams | None = None):
     with S.step(mesh, "count_after"):
         after = _count_after(mesh, params, comps)
         del comps
+    return before, after, head_warning
+
+
+def scan_info(mesh, colour: dict, meta: dict, params: CleanParams, n_raw: tuple, unit: tuple, before: dict,
+              after: dict, notes: list) -> dict:
+    """The clean record's metrics (``clean_scan``); a textured scan's new faces get their texture
+    coordinates here (``steps.texture_new_faces``)."""
+    from . import steps as S
+
+    unit, to_mm, size = unit
     info = {"unit": unit, "to_mm": to_mm, "size_in_file_units": size,
             "raw_to_clean": (np.diag([to_mm, to_mm, to_mm, 1.0])).tolist(),
             "n_vertices_raw": int(n_raw[0]), "n_faces_raw": int(n_raw[1]),
@@ -458,13 +504,13 @@ def clean_scan(path: str, params: CleanParams | None = None):
             "has_color": colour["kind"] == "vertex",
             "has_texture": colour["image"] is not None,
             "colour": colour["kind"] or "none",
-            "warnings": list(meta.get("colour_warnings", [])) + [w for w in (unit_note, head_warning) if w]}
+            "warnings": list(meta.get("colour_warnings", [])) + [w for w in notes if w]}
     if colour["image"] is not None:
         info["texture_size"] = list(colour["image"].shape[1::-1])
         info["texture_files"] = list(meta.get("texture_files", []))
         info["filled_faces_textured"] = S.texture_new_faces(mesh)
     info["steps"] = mesh.steps
-    return mesh, info, colour
+    return info
 
 
 def _repair_elements(mesh, params: CleanParams, it: int) -> dict | None:

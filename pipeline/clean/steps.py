@@ -253,15 +253,17 @@ def remove_non_manifold(mesh: ScanArrays, passes: int = 5) -> tuple[int, dict | 
     return removed, (None if (topo["non_manifold_edges"] or topo["non_manifold_vertices"]) else topo)
 
 
-def remove_small_components(mesh: ScanArrays, min_component_fraction: float) -> int:
+def remove_small_components(mesh: ScanArrays, min_component_fraction: float,
+                            components: tuple[int, np.ndarray] | None = None) -> int:
     """Remove the components (vertex graph) whose bounding-box diagonal is below
-    ``min_component_fraction`` of the largest component's. Returns the number removed."""
+    ``min_component_fraction`` of the largest component's. Returns the number removed.
+    ``components``: ``vertex_components(mesh.F, len(mesh.V))`` when the caller has them."""
     from ..geometry.topology import vertex_components
     from .repair import component_bounds
 
     if len(mesh.F) == 0:
         return 0
-    ncomp, lab = vertex_components(mesh.F, len(mesh.V))
+    ncomp, lab = components if components is not None else vertex_components(mesh.F, len(mesh.V))
     used = np.zeros(len(mesh.V), bool)
     used[mesh.F.ravel()] = True
     lo, hi = component_bounds(lab[used], mesh.V[used], ncomp)

@@ -1,29 +1,31 @@
-"""The working copy of a large clean scan, and which mesh each later stage reads.
+"""The working copy of a large scan, and which mesh each later stage reads.
 
 A structured-light or photogrammetry head of 3-10 M vertices samples the surface every
 0.1-0.3 mm. The landmark stage (42 renders at 256-512 px, closest points at the 0.5 mm level)
 and the wrap (the ICT base head has ~26k vertices; NICP matches within 3 mm) see nothing of
 that resolution, but loading, uploading and indexing the full mesh is most of their time and
-memory (5 M vertices: 36 s / 3.3 GB landmarks, 27 s / 3.3 GB wrap). So ``clean`` writes, beside
-the full-resolution ``clean.ply``, a decimated ``working.ply`` when the scan has more than
-``WORKING_MAX_VERTICES`` vertices; the landmark stage reads it (``working_mesh_path``), the wrap
-reads the landmark stage's aligned copy of it, and the texture bake reads the full-resolution
-clean mesh moved into the base frame (``full_resolution_scan``): the colour keeps every texel
-and vertex of the scan. Below the threshold there is no working copy and every stage reads
-what it read before (bit-identical results).
+memory (5 M vertices: 36 s / 3.3 GB landmarks, 27 s / 3.3 GB wrap). So a scan with more than
+``WORKING_MAX_VERTICES`` vertices is decimated first and repaired at that resolution
+(``large.py``): ``clean`` writes the repaired ``working.ply`` beside the full-resolution
+``clean.ply`` (merged, bad faces and floating components removed: the colour source); the
+landmark stage reads the working copy (``working_mesh_path``), the wrap reads the landmark
+stage's aligned copy of it, and the texture bake reads the full-resolution mesh moved into the
+base frame (``full_resolution_scan``): the colour keeps every texel and vertex of the scan.
+Below the threshold there is no working copy and every stage reads what it read before
+(bit-identical results).
 
-Decimation is quadric edge collapse (Garland & Heckbert 1997, "Surface simplification using
-quadric error metrics"), Sp. Forstmann's Fast-Quadric-Mesh-Simplification through the
-``fast-simplification`` package: seconds at 5 M vertices, where pymeshlab's
+Decimation (``decimate``) is quadric edge collapse (Garland & Heckbert 1997, "Surface
+simplification using quadric error metrics"), Sp. Forstmann's Fast-Quadric-Mesh-Simplification
+through the ``fast-simplification`` package: seconds at 5 M vertices, where pymeshlab's
 ``meshing_decimation_quadric_edge_collapse`` measured 466 s at 2 M vertices on this machine
 and vertex clustering (``cluster_decimate``, used for renders only) pinches a head scan at every cell a
 thin part crosses (756 non-manifold edges and 354 holes at 30 k vertices of a demo head, against
 0 and 3 here). The collapse can fold a few faces onto each other: duplicate faces are dropped
-and the faces on any non-manifold edge or vertex left removed (``steps.remove_non_manifold``), so the
-working copy is edge- and vertex-manifold like the clean mesh, and the pinholes this leaves are
-closed by the clean stage's own hole rule (same components and holes as the clean mesh). Vertex colours (a texture is
-sampled per vertex first, ``core.colour.vertex_colours``) are taken from the nearest full-resolution
-vertex (``scipy.spatial.cKDTree``).
+here, and the clean stage's repair (``repair.repair_arrays``) then removes whatever else is not
+manifold and closes the holes by its 1 mm-scale rule, so the working copy has the components and
+holes of the scan cleaned at normal size. Vertex colours (a texture is sampled per vertex first,
+``core.colour.vertex_colours``) are taken from the nearest full-resolution vertex
+(``scipy.spatial.cKDTree``, ``transfer_vertex_colours``).
 """
 from __future__ import annotations
 
@@ -36,78 +38,98 @@ log = logging.getLogger("scan3dmm.clean")
 
 WORKING_MAX_VERTICES = 500_000
 WORKING_NAME = "working.ply"
-PINHOLE_EDGES = 16
 
 
-def working_copy(mesh, max_vertices: int = WORKING_MAX_VERTICES, max_hole_mm: float = 60.0):
-    """A decimated copy of ``mesh`` (trimesh, mm) with about ``max_vertices`` vertices (quadric
-    edge collapse, see the module docstring), manifold, with vertex colours; the pinholes that
-    removing folded faces opens are closed below ``max_hole_mm`` (the clean stage's limit). Returns
-    ``(mesh, info)``; info records the method and the counts."""
+SLAB_FACES = 2_500_000   # faces per decimation slab: ~0.7 GB of the decimator's structures
+
+
+def decimate(V: np.ndarray, F: np.ndarray, max_vertices: int = WORKING_MAX_VERTICES
+             ) -> tuple[np.ndarray, np.ndarray, int]:
+    """``(V, F)`` decimated to about ``max_vertices`` vertices by quadric edge collapse (see the
+    module docstring), faces the collapse folded onto each other (the same three vertices twice,
+    either orientation: the first kept) and faces with a repeated vertex dropped. Returns
+    ``(vertices float64, faces int64, folded faces dropped)``; the caller repairs the rest
+    (``repair.repair_arrays``: non-manifold faces and the pinholes they leave).
+
+    Above ``SLAB_FACES`` faces the mesh is decimated in slabs first (``_decimate_slabs``): the
+    decimator holds ~290 bytes per face (its quadric, face and reference records, ~2.9 GB at
+    10 M faces), which would be most of a 5 M-vertex clean's memory; in slabs it holds one slab's."""
     import fast_simplification
-    import trimesh
-    from scipy.spatial import cKDTree
 
-    from ..core.colour import vertex_colours
-    from .steps import ScanArrays, remove_non_manifold
-
-    V = np.asarray(mesh.vertices, float)
-    F = np.asarray(mesh.faces)
-    reduction = 1.0 - float(max_vertices) / len(V)
-    Vd, Fd = fast_simplification.simplify(V.astype(np.float32), F.astype(np.int32), target_reduction=reduction,
-                                          agg=7)
+    Vd, Fd = np.asarray(V, np.float32), np.asarray(F, np.int32)
+    if len(Fd) > SLAB_FACES:
+        Vd, Fd = _decimate_slabs(Vd, Fd, 2 * int(max_vertices))
+    reduction = 1.0 - float(max_vertices) / len(Vd)
+    if reduction > 0:
+        Vd, Fd = fast_simplification.simplify(Vd, Fd, target_reduction=reduction, agg=7)
     Vd = np.asarray(Vd, float)
     Fd = np.asarray(Fd, np.int64)
-    # folded faces: the same three vertices twice (either orientation): keep the first
     srt = np.sort(Fd, axis=1)
     _, first = np.unique(srt, axis=0, return_index=True)
     n_dup = int(len(Fd) - len(first))
     Fd = Fd[np.sort(first)]
     Fd = Fd[(Fd[:, 0] != Fd[:, 1]) & (Fd[:, 1] != Fd[:, 2]) & (Fd[:, 0] != Fd[:, 2])]
-    n_pinched = n_closed = 0
-    m = ScanArrays(Vd, Fd)    # one edge sort, kept up to date through the loop (steps.ScanArrays)
-    for _ in range(3):   # closing can pinch again: check, until nothing is removed or closed
-        removed, _ = remove_non_manifold(m, passes=3)
-        n_pinched += removed
-        closed = _close_pinholes(m, max_hole_mm)
-        n_closed += closed
-        if not removed and not closed:
-            break
-    Vd, Fd = m.V, m.F.astype(np.int64)
-    del m
-    col = vertex_colours(mesh)
-    kw = {}
-    if col is not None:
-        _, nearest = cKDTree(V).query(Vd, k=1, workers=1)
-        kw["vertex_colors"] = np.c_[col[nearest], np.full(len(Vd), 255, np.uint8)]
-    out = trimesh.Trimesh(Vd, Fd, process=False, **kw)
-    info = {"file": WORKING_NAME, "method": "quadric edge collapse (fast-simplification)",
-            "max_vertices": int(max_vertices), "n_vertices": int(len(out.vertices)),
-            "n_faces": int(len(out.faces)), "folded_faces_removed": n_dup, "pinched_faces_removed": n_pinched,
-            "pinholes_closed": int(n_closed), "n_vertices_full": int(len(V))}
-    log.info("working copy: %d -> %d vertices (%d folded and %d pinched faces removed, %d pinholes closed)",
-             info["n_vertices_full"], info["n_vertices"], n_dup, n_pinched, n_closed)
-    return out, info
+    return Vd, Fd, n_dup
 
 
-def _close_pinholes(m, max_hole_mm: float) -> int:
-    """Unreferenced vertices dropped and the small holes the removed folds and pinches left closed
-    with the clean stage's own rule (``steps.close_small_holes``: perimeter at a 1 mm scale
-    below ``max_hole_mm``, never the longest loop), so the working copy keeps the clean mesh's
-    holes and no others. ``m``: ``steps.ScanArrays`` (changed in place). Returns the number of
-    holes closed."""
-    from .repair import boundary_loop_stats
-    from .steps import close_small_holes
+def _decimate_slabs(V: np.ndarray, F: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """A first decimation in slabs to about ``n_vertices`` vertices in all: the faces cut into
+    ``ceil(F / SLAB_FACES)`` slabs of equal face count along the longest axis (by face centroid),
+    each decimated on its own with its open border kept (``preserve_border``: the vertices on the
+    cut and on the scan's holes are never collapsed, so they keep their exact positions), then
+    the slabs joined again by merging the vertices at the same position (the cut's vertices, in
+    both slabs). The caller's final pass over the joined mesh decimates the borders too.
+    Hand-written around the decimator: the package has no memory bound or out-of-core mode."""
+    import fast_simplification
 
-    m.drop_unreferenced()
-    bnd, _, per, _ = boundary_loop_stats(m.V, m.F, m.topology())
-    if len(per) == 0:
-        return 0
-    # a pinhole spans a few edges: at most PINHOLE_EDGES of the copy's boundary edge length (a
-    # hole the clean mesh kept open, >= max_hole_mm at full resolution, is measured shorter on
-    # the coarser copy and must stay open)
-    h = float(np.median(np.linalg.norm(m.V[bnd[:, 0]] - m.V[bnd[:, 1]], axis=1)))
-    return close_small_holes(m, min(max_hole_mm, PINHOLE_EDGES * h))
+    from .repair import _unique_rows
+
+    k = int(np.ceil(len(F) / SLAB_FACES))
+    axis = int(np.argmax(np.ptp(V, axis=0)))
+    c = V[F[:, 0], axis].astype(float) + V[F[:, 1], axis] + V[F[:, 2], axis]
+    cuts = np.quantile(c, np.arange(1, k) / k)
+    slab = np.searchsorted(cuts, c)
+    del c
+    Vs, Fs, base = [], [], 0
+    for i in range(k):
+        Fi = F[slab == i]
+        used, local = np.unique(Fi, return_inverse=True)
+        Vi = V[used]
+        Fi = local.reshape(-1, 3).astype(np.int32)
+        del local, used
+        target = max(1.0 - n_vertices * len(Fi) / len(F) / len(Vi), 0.0)
+        Vdi, Fdi = fast_simplification.simplify(Vi, Fi, target_reduction=target, agg=7, preserve_border=True)
+        del Vi, Fi
+        Vs.append(np.asarray(Vdi, np.float32))
+        Fs.append(np.asarray(Fdi, np.int64) + base)
+        base += len(Vdi)
+    del slab
+    Vj = np.concatenate(Vs)
+    Fj = np.concatenate(Fs)
+    first, inv = _unique_rows(Vj)          # the cut's vertices: the same position in both slabs
+    Fj = inv[Fj]
+    keep = (Fj[:, 0] != Fj[:, 1]) & (Fj[:, 1] != Fj[:, 2]) & (Fj[:, 0] != Fj[:, 2])
+    return np.ascontiguousarray(Vj[first]), np.ascontiguousarray(Fj[keep], np.int32)
+
+
+def transfer_vertex_colours(mesh, colour: dict, points: np.ndarray) -> np.ndarray | None:
+    """RGBA vertex colours (n, 4) uint8 at ``points`` (the working copy's vertices) from the
+    full-resolution arrays ``mesh`` (``steps.ScanArrays``): the nearest full-resolution vertex's
+    colour (``scipy.spatial.cKDTree``); a texture is sampled per vertex first
+    (``core.colour.vertex_colours``). None for a scan without colour."""
+    from scipy.spatial import cKDTree
+
+    if colour.get("kind") == "vertex" and mesh.vc is not None:
+        col = np.asarray(mesh.vc)[:, :3]
+    elif colour.get("image") is not None and mesh.W is not None:
+        from ..core.colour import vertex_colours
+        from .repair import mesh_of
+
+        col = vertex_colours(mesh_of(mesh, colour))
+    else:
+        return None
+    _, nearest = cKDTree(mesh.V).query(points, k=1, workers=1)
+    return np.c_[col[nearest], np.full(len(points), 255, np.uint8)].astype(np.uint8)
 
 
 def working_mesh_path(st, folder: Path) -> Path:

@@ -72,6 +72,30 @@ def pad_charts(img: np.ndarray, filled: np.ndarray, padding: int) -> np.ndarray:
     return img
 
 
+def scan_index(scan_mesh):
+    """The bake's closest-point index on the scan and the mask of its faces touching the open
+    boundary: what ``face.surface.ScanSurface(V, F, boundary_rings=0)`` gives the bake (the same
+    float32-rounded positions in ``geometry.closest.ClosestPointIndex``, the same faces), built
+    without its copies, normals and row-wise edge sort: the boundary edges (one face) come from one
+    1-D sort of int64 edge keys (``clean.repair.edge_arrays``) instead of ``np.unique(axis=0)`` over
+    the (3F, 2) edge rows, which at a 5 M-vertex scan's 30 M half-edges is most of the bake's time.
+    Returns ``(index, on_boundary)``."""
+    from ..clean.repair import edge_arrays
+    from ..geometry.closest import ClosestPointIndex
+
+    F = np.asarray(scan_mesh.faces)
+    if len(F) == 0:
+        raise ValueError("scan has no faces")
+    ue, _, cnt = edge_arrays(F)          # before the BVH: the sort's temporaries are freed first
+    on_vertex = np.zeros(len(scan_mesh.vertices), bool)
+    on_vertex[ue[cnt == 1].ravel()] = True
+    del ue, cnt
+    on_boundary = on_vertex[F].any(axis=1)
+    del on_vertex
+    V = np.asarray(scan_mesh.vertices, np.float32).astype(float)   # as ScanSurface rounds them
+    return ClosestPointIndex(V, F), on_boundary
+
+
 def bake_texture(wrapped_vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, faces_uv: np.ndarray,
                  scan_mesh, size: int = 1024, max_distance_mm: float = 3.0, padding: int = 8):
     """Bake ``scan_mesh``'s colour (same frame as ``wrapped_vertices``) into the base UV layout.
@@ -80,14 +104,13 @@ def bake_texture(wrapped_vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray
     that found scan colour (the rest were inpainted)."""
     import cv2
 
-    from ..face.surface import ScanSurface
-
     tri_id, ys, xs, bary = rasterize_uv(np.asarray(uv, float), np.asarray(faces_uv), size)
     f = tri_id[ys, xs]
     P = np.einsum("ij,ijk->ik", bary, np.asarray(wrapped_vertices, float)[np.asarray(faces)[f]])
-    surf = ScanSurface(np.asarray(scan_mesh.vertices), np.asarray(scan_mesh.faces), boundary_rings=0)
-    dist, tri, sb, _ = surf.index.query(P)  # closest scan point: triangle and barycentric weights
-    ok = (dist <= max_distance_mm) & ~surf.on_boundary[tri]
+    index, on_boundary = scan_index(scan_mesh)
+    dist, tri, sb, _ = index.query(P)  # closest scan point: triangle and barycentric weights
+    del index
+    ok = (dist <= max_distance_mm) & ~on_boundary[tri]
     col = _scan_colors(scan_mesh, tri, sb)
     img = np.zeros((size, size, 3), np.uint8)
     img[ys[ok], xs[ok]] = np.clip(np.round(col[ok]), 0, 255).astype(np.uint8)
