@@ -354,3 +354,29 @@ def _assert_topology_is_fresh(a):
         np.testing.assert_array_equal(kept[k], fresh[k], err_msg=k)
     np.testing.assert_array_equal(kept["ue"][kept["inv"]], fresh["ue"][fresh["inv"]])
     np.testing.assert_array_equal(kept["count"][kept["inv"]], fresh["count"][fresh["inv"]])
+
+
+@pytest.mark.parametrize("policy", ["fail", "largest"])
+def test_two_heads_above_the_working_threshold(tmp_path, policy):
+    """The several-heads policy holds on the decimate-first path (``clean.large``): a file with two
+    ICT heads 300 mm apart (the second at 0.8x) above a 20k working-copy threshold fails naming the
+    file by default; with ``largest`` both the full-resolution mesh and the working copy keep the
+    full-size head and the record warns."""
+    base = load_base()
+    V = base.vertices.astype(float)
+    c = V.mean(0)
+    V2 = (V - c) * 0.8 + c + [300.0, 0, 0]
+    path = tmp_path / "two heads.ply"
+    trimesh.Trimesh(np.r_[V, V2], np.r_[base.faces, base.faces + len(V)], process=False).export(path)
+    st = clean_one(str(path), str(tmp_path / "out"), CleanParams(multiple_heads=policy), record_failure=True,
+                   working_max_vertices=20_000)
+    if policy == "fail":
+        assert not st.ok and "two heads.ply" in st.reason and "2 head-sized surfaces" in st.reason
+        return
+    assert st.ok, st.reason
+    assert "working_copy" in st.metrics and any("kept the largest, dropped 1" in w for w in st.metrics["warnings"])
+    assert st.metrics["full_resolution"]["n_vertices"] == st.metrics["n_vertices"] <= len(V)
+    for name in (st.outputs["mesh"], st.outputs["working"]):
+        mesh = load_mesh(tmp_path / "out" / name)
+        assert np.ptp(mesh.vertices[:, 0]) == pytest.approx(np.ptp(V[:, 0]), rel=0.02), name
+        assert abs(mesh.vertices[:, 0].mean() - V[:, 0].mean()) < 20, name
