@@ -17,11 +17,11 @@ they came from is reported).
 
 Methods: ``current`` = the wrap and stabilizer as they were at the start of this round
 (``CURRENT``, ``CURRENT_STABILIZER``: identity + ICT's 53 expression shapes in [0, 1], NICP alpha
-10, 3, 1, 0.3; stabilizer removes the wrap's expression once), ``new`` = ``Wrapper()`` and
-``MouthStabilizer(neutralize_rounds=2)``; ``--landed`` adds ``landed`` = the wrap before issue 12 (prior:
+10, 3, 1, 0.3; stabilizer removes the wrap's expression once), ``new`` = ``NEW`` (the same plus the
+motion-coherence warp between prior and NICP) with the same stabilizer; ``--landed`` adds ``landed`` = the wrap before issue 12 (prior:
 identity modes + jawOpen, unbounded; stabilizer: jaw closing only). ``--variant NAME=JSON`` adds
 Wrapper settings (for choosing on the dev seed). On the bump rows two diagnostics run beside
-them: ``oracle_init`` (the new NICP started from the true head without its bumps) and
+them: ``oracle_init`` (the new method's warp and NICP started from the true head without its bumps) and
 ``prior_only`` (the new shape-prior fit with a rigid NICP, alpha 1e4, one iteration).
 
 Metrics (mm, raw-scan frame scaled to mm, so no alignment enters them):
@@ -74,21 +74,26 @@ log = logging.getLogger("bench_wrap")
 
 # The wrap as landed before issue 12 (kept here as the named baseline, not in the package).
 LANDED = {"prior_expressions": ["jawOpen"], "prior_expression_bounds": None, "prior_expression_prior": 0.1,
-          "stiffness": [10.0, 1.0], "landmark_weight": [3.0, 0.0], "max_distance_mm": [10.0, 3.0], "max_iter": 5}
+          "stiffness": [10.0, 1.0], "landmark_weight": [3.0, 0.0], "max_distance_mm": [10.0, 3.0], "max_iter": 5,
+          "warp_beta_mm": None}
 # The wrap and stabilizer at the start of this round (issue 12, second pass): the baseline.
 CURRENT = {"stiffness": [10.0, 3.0, 1.0, 0.3], "landmark_weight": [3.0, 0.0, 0.0, 0.0],
-           "max_distance_mm": [10.0, 5.0, 3.0, 3.0], "max_iter": 5, "backward_weight": [0.0, 0.0, 0.0, 0.0]}
+           "max_distance_mm": [10.0, 5.0, 3.0, 3.0], "max_iter": 5, "backward_weight": [0.0, 0.0, 0.0, 0.0],
+           "warp_beta_mm": None}
 CURRENT_STABILIZER = {"neutralize_rounds": 1, "min_weight": 0.02}
 # The stabilizer is the current one for both (round 6 compares wraps only).
 NEW_STABILIZER = CURRENT_STABILIZER
-# The candidate of round 6 (issue 12 item 4): bidirectional correspondences at the fine NICP
-# levels, the scan->template rows point-to-plane (mu 4 at alpha 1, 0.3; chosen on the dev seed
-# among point-to-point mu 0.5 / 1 / 2 and point-to-plane mu 2 / 4; the point-to-point mu 2 run of
-# the report seed is in the session-6 note of wrap.md). Round 5's candidate (fine-level robust
-# landmarks), fine-level landmarks (beta 1) and the final projection (``projection_smoothness``)
-# stay options, run with --variant.
-NEW = {"backward_weight": [0.0, 0.0, 4.0, 4.0], "backward_point_to_plane": True}
-PRIOR_ONLY = {"stiffness": [1e4], "landmark_weight": [0.0], "max_distance_mm": [3.0], "max_iter": 1}
+# The candidate of round 7 (issue 12 item 4): a motion-coherence warp between the shape prior and
+# NICP (``pipeline.wrap.nicp.coherent_warp``: a Gaussian-kernel displacement field, kernel width
+# beta, RKHS-norm weight lambda, control points on the face proper), so the out-of-span part of a
+# head moves the surface as a smooth field in space instead of where NICP's per-vertex stiffness
+# leaves the prior's sliding. Chosen on the dev seed 1201 (the note of wrap.md). Round 6's
+# candidate (point-to-plane scan->template rows, mu 4 at alpha 1, 0.3), round 5's (fine-level
+# robust landmarks), fine-level landmarks (beta 1) and the final projection stay options, run
+# with --variant.
+NEW = {"warp_beta_mm": 25.0, "warp_smoothness": 30.0}
+PRIOR_ONLY = {"stiffness": [1e4], "landmark_weight": [0.0], "max_distance_mm": [3.0], "max_iter": 1,
+              "warp_beta_mm": None}
 SETS = ("ict_neutral", "ict_expression", "surrey", "surrey_expression", "meshmonk")
 
 
@@ -377,11 +382,9 @@ def main(argv=None):
                     # without its bumps (a perfect prior fit); what stays is what a registration
                     # that sees only the surface cannot recover (the bumps' tangential motion).
                     w = methods["new"][0]
-                    ears = lm.ears_base is not None
-                    tg = np.r_[lm.base68, lm.ears_base] if ears else lm.base68
-                    cf = np.r_[lm.confidence68, lm.ears_confidence] if ears else lm.confidence68
                     t = time.perf_counter()
-                    r = w.nicp(ears).register(V0, Fs, tg, cf, init_vertices=truth.oracle_init)
+                    # the new method's stages after the prior (warp, NICP), started from the true head
+                    r = w.wrap(V0, Fs, lm, prior=(truth.oracle_init, {}))
                     row["oracle_init"] = {**evaluate(base, apply(to_mm, r.vertices), truth, ss, scan_mm, lm_rec, face,
                                                      core, visible), "seconds": time.perf_counter() - t}
                     t = time.perf_counter()
@@ -507,10 +510,10 @@ def markdown(out):
                       f"({c['normal_mean']:.3f} / {c['tangential_mean']:.3f}); p95 wrap {b['p95']:.2f}, oracle {c['p95']:.2f}; "
                       f"surface (what the scan shows) wrap {b['surface_mean']:.3f} / p95 {b['surface_p95']:.3f}")
         md += ["", "NICP removes the prior's normal error and keeps most of its sliding: the scan does not show it. "
-               "The oracle is the floor of a registration that sees the surface and these landmarks (its tangential "
-               "part is the bumps' own sliding); a target below the oracle's numbers is not reachable by a wrap, "
-               "only a prior whose correspondence is closer to the truth's (or landmarks trusted at the fine levels, "
-               "which detected landmarks 1-3 mm off do not allow) would close the rest."]
+               "What the scan does not show is the regulariser's choice: NICP's per-vertex stiffness keeps the prior's "
+               "sliding, the motion-coherence warp moves a region as one smooth field in space (which is how the bumps "
+               "were made: a Gaussian-kernel field contains them, so on these rows the warp is favoured by "
+               "construction; the real MeshMonk face's landmark vertices are the check that does not share it)."]
     ex = [(k, m, v) for k, ent in out["summary"].items() for m, v in ent.items()
           if isinstance(v, dict) and "expression_error" in v and k.startswith("ict_expression |")]
     if ex:
@@ -528,7 +531,7 @@ def markdown(out):
            "the centre it also slides points along the surface, a motion no surface measurement shows (the "
            "scan is the same whichever way points slid); only the 68 landmarks and the model's sense of "
            "correspondence carry it. `normal / tangential` = the per-vertex error split along the true head's "
-           "normals. `oracle_init` = the new NICP started from the true head without its bumps (a perfect "
+           "normals. `oracle_init` = the new method's warp and NICP started from the true head without its bumps (a perfect "
            "prior): what a registration that sees only the surface keeps of the sliding; `prior_only` = the "
            "shape-prior fit alone (rigid NICP, alpha 1e4, one iteration). "
            "`scan p95` = scan-to-wrap distance p95 over the face. `lm wrap / stage` = mean distance to the true "
@@ -540,7 +543,8 @@ def markdown(out):
            "(unbounded), NICP alpha 10, 1, jaw-closing stabilizer; `current` = the wrap at the start of this round "
            "(identity + 53 ICT expressions in [0, 1], NICP alpha 10, 3, 1, 0.3) with the stabilizer removing the "
            "wrap's expression once (template->scan correspondences only; the `Wrapper()` defaults); `new` = the same "
-           "plus scan->template correspondences at the two fine levels (point-to-plane, mu 4 at alpha 1, 0.3, `NEW`), "
+           "plus a motion-coherence warp between the prior and NICP (`NEW`: Gaussian-kernel displacement field, beta "
+           f"{NEW.get('warp_beta_mm')} mm, lambda {NEW.get('warp_smoothness')}, control points on the face proper), "
            "same stabilizer; both on the active-set prior QP (the same minimiser "
            "as the BVLS of earlier rounds to 1e-12). Methods with the same settings share one wrap, timed once; "
            "methods with the same prior settings share the prior fit (its time counted in each). `s/scan (CPU)` = wrap wall seconds per scan on the loaded 2-core machine (process CPU seconds, all threads, which the load does not inflate).", ""]

@@ -444,3 +444,32 @@ def test_bidirectional_correspondences_and_final_projection_reach_a_sharp_bump(b
     # and each row's data weight is capped at 1 (the template factorization is kept).
     assert sw["bid"] < 0.995 * sw["fwd"], sw
     assert err["proj"] < 1.05 * err["fwd"], err
+
+
+def test_coherent_warp_moves_a_bumped_face_as_one_field(base):
+    """Smooth bumps pushed along fixed directions slide the surface under them, which closest points
+    (and point-to-plane rows) do not show; the motion-coherence warp recovers the sliding too.
+    Kernel width 40 mm, not the bumps' 25 mm (measured: mean 1.162 -> 0.158 mm, tangential 0.763 -> 0.148;
+    closest points 0.812, tangential 0.768)."""
+    from pipeline.geometry.topology import vertex_normals
+    from pipeline.wrap.nicp import coherent_warp
+
+    V, F, fm = base.vertices.astype(float), base.faces.astype(np.int64), base.face_mask
+    rng = np.random.default_rng(5)
+    k = rng.choice(np.flatnonzero(fm), 12, replace=False)
+    c, nk, a = V[k], vertex_normals(V, F)[k], rng.uniform(-4.0, 4.0, 12)
+    T = V + (np.exp(-((V[:, None] - c[None]) ** 2).sum(-1) / (2 * 25.0 ** 2)) * a) @ nk
+    surf = ScanSurface(T, F)
+    nt = vertex_normals(T, F)
+
+    def err(X):
+        d = X - T
+        dn = np.einsum("ij,ij->i", d, nt)
+        return np.linalg.norm(d, axis=1)[fm].mean(), np.linalg.norm(d - dn[:, None] * nt, axis=1)[fm].mean()
+
+    W, info = coherent_warp(V, F, surf, beta_mm=40.0, smoothness=1.0, region=fm)
+    P = surf.closest(V)[0]  # closest points: on the surface, but slid
+    (e0, t0), (e, t), (ep, tp) = err(V), err(W), err(P)
+    assert info["control_points"] > 50 and info["iterations"] >= 2
+    assert e < 0.25 * e0 and t < 0.3 * t0, (e0, t0, e, t)
+    assert t < 0.5 * tp, (tp, t)

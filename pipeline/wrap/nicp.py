@@ -356,3 +356,78 @@ class OptimalStepNICP:
                                        self.max_angle_deg)
         out = cur * s + c
         return NICPResult(out, valid, dist * s, records, time.perf_counter() - t0, t_setup)
+
+
+def coherent_warp(vertices: np.ndarray, faces: np.ndarray, surface: ScanSurface, beta_mm: float = 25.0,
+                  smoothness: float = 1.0, spacing_mm: float | None = None, iterations: int = 5,
+                  max_distance_mm: float = 10.0, max_angle_deg: float = 90.0, robust_mm: float | None = 2.0,
+                  rows: int = 8000, seed: int = 0, region: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """A smooth space warp of a template shape onto a scan, regularised by motion coherence
+    (Yuille & Grzywacz 1989; the Gaussian-kernel displacement field of Coherent Point Drift,
+    Myronenko & Song 2010, and of MeshMonk's visco-elastic smoothing, White et al. 2019):
+
+        d(x) = sum_j c_j exp(-|x - x_j|^2 / (2 beta^2)),
+        min_c  sum_i w_i (n_i . (v_i + d(v_i) - u_i))^2  +  lambda sum_jk c_j . c_k G_jk
+
+    with control points x_j (the matched template vertices inside ``region``, default all, one per
+    ``spacing_mm`` voxel; default 0.75 beta), G_jk = exp(-|x_j - x_k|^2 / (2 beta^2)) (the field's RKHS norm, CPD's
+    regulariser), u_i / n_i the scan's closest point / normal (``ScanSurface.match`` rejections),
+    w_i Geman-McClure weights of scale ``robust_mm``, re-matched ``iterations`` times (the energy
+    is quadratic in c once the matches are fixed: one (3m x 3m) solve per iteration).
+
+    Why (issue 12 item 4, wrap outside the span): point-to-plane rows only see the normal part of
+    a shape difference; which way the surface slid is the regulariser's choice. NICP's per-vertex
+    affine stiffness leaves the sliding where the shape prior put it; a field that is smooth in
+    space moves a region as one (a bump pushed along one direction moves its flanks along it too),
+    the motion coherence assumption. Written here: scipy has no kernel-regularised point-to-plane
+    fit; it is one dense solve per iteration on our arrays. Returns (warped vertices, info)."""
+    V = np.asarray(vertices, float)
+    F = np.asarray(faces, np.int64)
+    h = float(spacing_mm) if spacing_mm else 0.75 * float(beta_mm)
+    _, valid, _ = surface.match(V, vertex_normals(V, F), max_distance_mm, max_angle_deg)
+    if valid.sum() < 10:
+        return V, {"control_points": 0, "iterations": 0}
+    cand = np.flatnonzero(valid if region is None else valid & np.asarray(region, bool))
+    if len(cand) < 10:
+        return V, {"control_points": 0, "iterations": 0}
+    _, first = np.unique(np.floor(V[cand] / h).astype(np.int64), axis=0, return_index=True)
+    C = V[cand[np.sort(first)]]
+    m = len(C)
+    inv2b2 = 1.0 / (2.0 * float(beta_mm) ** 2)
+    sq = lambda A, B: ((A[:, None, :] - B[None, :, :]) ** 2).sum(-1)  # noqa: E731
+    G = np.exp(-sq(C, C) * inv2b2)
+    Phi = np.exp(-sq(V, C) * inv2b2)  # (n, m), fixed: the field is a function of the start shape
+    Phi[Phi < 1e-6] = 0.0
+    support = Phi.max(axis=1) > 1e-3  # rows the field reaches (beyond ~3.7 beta of every control point: none)
+    rng = np.random.default_rng(seed)
+    c = np.zeros((m, 3))
+    cur = V
+    R = np.kron(np.eye(3), G) * float(smoothness)  # coordinates stacked: [c_x; c_y; c_z]
+    info = {"control_points": int(m), "iterations": 0}
+    for it in range(int(iterations)):
+        tgt, ok, _ = surface.match(cur, vertex_normals(cur, F), max_distance_mm, max_angle_deg)
+        idx = np.flatnonzero(ok & support)
+        if len(idx) < 10:
+            break
+        if len(idx) > rows:
+            idx = np.sort(rng.choice(idx, rows, replace=False))
+        n = surface.last_normals[idx]
+        b = np.einsum("ij,ij->i", n, tgt[idx] - V[idx])      # residual from the start shape
+        w = np.ones(len(idx))
+        if robust_mm:
+            r = np.einsum("ij,ij->i", n, tgt[idx] - cur[idx])
+            w = 1.0 / (1.0 + (r / float(robust_mm)) ** 2) ** 2
+        A = np.concatenate([Phi[idx] * n[:, a:a + 1] for a in range(3)], axis=1)  # (k, 3m)
+        Aw = A * w[:, None]
+        H = A.T @ Aw + R
+        cv = np.linalg.solve(H + 1e-9 * np.trace(H) / len(H) * np.eye(len(H)), Aw.T @ b)
+        c = np.stack([cv[a * m:(a + 1) * m] for a in range(3)], axis=1)
+        new = V + Phi @ c
+        moved = float(np.linalg.norm(new - cur, axis=1).max())
+        cur = new
+        info["iterations"] = it + 1
+        log.info("wrap: coherent warp iter %d: %d rows, moved %.3f mm", it, len(idx), moved)
+        if moved < 0.02:
+            break
+    info["max_displacement_mm"] = float(np.linalg.norm(cur - V, axis=1).max())
+    return cur, info

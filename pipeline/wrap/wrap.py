@@ -36,7 +36,7 @@ from ..geometry.topology import vertex_normals
 from ..face.prior import fit_shape_prior
 from ..face.surface import ScanSurface
 from .frames import ScanLandmarks
-from .nicp import OptimalStepNICP
+from .nicp import OptimalStepNICP, coherent_warp
 
 log = logging.getLogger("scan3dmm.wrap")
 
@@ -155,6 +155,15 @@ class Wrapper:
     None: off; ``projection_iterations`` rounds).
     Relaxation (``relax.tangential_relax``): ``relax_iterations`` (0: off) towards the Laplacian
     coordinates of ``relax_reference`` ("prior" fit or "template"), step ``relax_step``.
+    Motion-coherence warp (``nicp.coherent_warp``, issue 12 round 7): ``warp_beta_mm`` (None: off)
+    the Gaussian kernel width of a smooth displacement field fitted between the prior and NICP
+    (control points on the face proper, ``face_core_``), ``warp_smoothness`` its RKHS-norm weight,
+    ``warp_iterations`` closest-point rounds, ``warp_robust_mm`` its Geman-McClure scale. Dev seed
+    1201 (2 heads a set, GT landmarks), off -> beta 25 mm, lambda 30: ICT neutral + bumps 0.724 ->
+    0.660 mm (p95 1.615 -> 1.408), expression + bumps 0.799 -> 0.736 (1.743 -> 1.624), Surrey 0.094
+    -> 0.093, but in-span ICT neutral 0.201 -> 0.215 and expression 0.223 -> 0.227 (lambda 100:
+    0.692, 0.771, 0.206, 0.224; beta 40, lambda 30: 0.680, 0.772, 0.210, 0.225). Off by default
+    (``scripts/bench_wrap.py`` runs it as ``new``; reports/bench/wrap.md).
     """
 
     def __init__(self, prior_modes=100, prior_iterations=10, prior_landmark_weight=0.02, prior_landmark_iterations=4,
@@ -165,7 +174,7 @@ class Wrapper:
                  refactor_fraction=None, landmark_robust_mm=None, backward_weight=None, backward_samples=20000,
                  projection_smoothness=None, projection_iterations=2, backward_point_to_plane=True,
                  relax_iterations=0, relax_reference="prior",
-                 relax_step=0.5):
+                 relax_step=0.5, warp_beta_mm=None, warp_smoothness=10.0, warp_iterations=5, warp_robust_mm=2.0):
         self.prior_modes = prior_modes
         self.prior_iterations = prior_iterations
         self.prior_landmark_weight = prior_landmark_weight
@@ -196,6 +205,10 @@ class Wrapper:
         self.relax_iterations = relax_iterations
         self.relax_reference = relax_reference
         self.relax_step = relax_step
+        self.warp_beta_mm = warp_beta_mm
+        self.warp_smoothness = warp_smoothness
+        self.warp_iterations = warp_iterations
+        self.warp_robust_mm = warp_robust_mm
 
     @classmethod
     def param_names(cls) -> list[str]:
@@ -293,7 +306,13 @@ class Wrapper:
                                          expression_l1=p["prior_expression_l1"],
                                          landmark_index=idx, max_distance_mm=p["max_distance_mm"][0])
         t_prior, c_prior = time.perf_counter() - t0, time.process_time() - c0
-        res = self.nicp(with_ears).register(vertices, faces, targets, conf, init_vertices=init, surface=surface)
+        start, warp_info = init, None
+        if p["warp_beta_mm"] and init is not None:
+            start, warp_info = coherent_warp(init, self.base_.faces, surface, beta_mm=p["warp_beta_mm"],
+                                             smoothness=p["warp_smoothness"], iterations=p["warp_iterations"],
+                                             max_distance_mm=p["max_distance_mm"][0], max_angle_deg=p["max_angle_deg"],
+                                             robust_mm=p["warp_robust_mm"], region=self.face_core_)
+        res = self.nicp(with_ears).register(vertices, faces, targets, conf, init_vertices=start, surface=surface)
         if p["relax_iterations"] > 0:
             from .relax import tangential_relax
 
@@ -323,6 +342,8 @@ class Wrapper:
             "prior_rotation_deg": float(coef["rotation_deg"]) if "rotation_deg" in coef else None,
             "iterations": len(res.iterations), "with_ears": bool(with_ears),
         }
+        if warp_info is not None:
+            metrics["coherent_warp"] = warp_info
         # A face-only scan leaves the template's head and neck unmatched: judge the face proper.
         if metrics["matched_fraction_face"] < 0.5:
             from ..core.status import StageError
