@@ -13,7 +13,8 @@ from pipeline.measure.binding import MeasurementBinding
 from pipeline.measure.build import bind_measurements, load_binding
 from pipeline.measure.definitions import MeasurementSet, load_measurements, to_base_frame
 from pipeline.measure.edit import FaceEditor, edit_metrics, parse_edit
-from pipeline.measure.report import BENCH_DIR
+from pipeline.core.io import write_json
+from pipeline.measure.compare import REGIMES, ranking
 from pipeline.measure.subspace import GlobalPCASubspace, PartSubspace
 from pipeline.geometry.rigid import apply, random_rigid
 from pipeline.model.build import BuildParams, build_model
@@ -291,19 +292,35 @@ def test_cli_bind_edit_measure(tmp_path, base, data, ms):
             val.append(d.name)
     out = tmp_path / "measure"
     assert main(["bind-measurements", str(mp), *statuses, "--val", *val, "--max-demo-edits", "1",
-                 "--compare-edits", "6", "--baselines", "global_pca", "--out", str(out), "-q"]) == 0
+                 "--compare-edits", "8", "--baselines", "global_pca", "--out", str(out), "-q"]) == 0
     st = json.loads((out / "status.json").read_text())
     assert st["ok"] and st["metrics"]["n_val"] == N_VAL and st["metrics"]["demo_edits_within_0.1"] == 1
     html = (out / "report.html").read_text()
     assert "plotly" in html[:3_000_000] and "Table 4.3" in html and "Gallery: global edits" in html
-    # the benchmark's 1,000-edit comparison (reports/bench/measure.json + its plots) is in the group report
-    bench = json.loads((BENCH_DIR / "measure.json").read_text())
-    assert "random edits per method (scripts/bench_measure.py)" in html and bench["edits"] >= 1000
-    assert all(f"group &#x27;{g}&#x27;" in html or f"group '{g}'" in html for g in bench["groups"])
+    # the group's own random edits (every regime) with the target's verdicts, and the benchmark's section
+    assert "Random edits on the held-out heads" in html and "met (lower or tie)" in html
+    assert "random edits per method (scripts/bench_measure.py)" in html
     re_ = st["metrics"]["random_edits"]
     assert set(re_) == {"ours local", "ours local + correlation", "ours global", "ours global + correlation",
-                        "global PCA"} and all(v["edits"] == 6 for v in re_.values())
-    assert re_["ours local"]["median_error"] < 0.01 and st["metrics"]["selection_value_heldout"]["share_beaten"] > 0.5
+                        "global PCA"} and all(v["edits"] == 8 for v in re_.values())
+    assert set(re_["ours local"]["by_regime"]) == set(REGIMES)
+    assert re_["ours local"]["by_regime"]["single"]["median_error_std"] < 0.01      # measured 0.002
+    assert st["metrics"]["selection_value_heldout"]["share_beaten"] > 0.5
+    # the benchmark's section reads a measure.json of bench_measure.py's layout (here one written from this
+    # group's own summaries, so the test needs no committed output) and says so when there is none
+    from pipeline.core.report import Report
+    from pipeline.measure.report import bench_comparison
+
+    bdir = tmp_path / "bench"
+    write_json(bdir / "measure.json", {"edits": 8, "n": N_HEADS, "n_val": N_VAL, "regimes": REGIMES, "groups": {
+        "test group": {"n_train": N_HEADS - N_VAL, "n_val": N_VAL, "selected": st["metrics"]["selected"],
+                       "summary": re_, "ranking": ranking(re_), "plot": "none.png"}}})
+    rep = Report("bench")
+    assert bench_comparison(rep, bdir) and not bench_comparison(Report("none"), tmp_path / "nothing")
+    rep.write(tmp_path / "bench.html")
+    bh = (tmp_path / "bench.html").read_text()
+    assert "Group &#x27;test group&#x27;" in bh or "Group 'test group'" in bh
+    assert "whole vector" in bh and "global PCA" in bh
     binding, selected = load_binding(out / "binding.npz", ms, model.n_eigenvectors)
     assert selected == st["metrics"]["selected"]
     eo = tmp_path / "edit"
@@ -368,13 +385,15 @@ def test_off_part_metrics_split_small_part_and_mask_edits():
     D[3:, 0] = [-1.0, 0.0, 1.0]                    # piece 1 spreads apart
     sc = _shape_change(D, np.array([0, 0, 0, 1, 1, 1]), np.ones(6, bool))
     assert np.allclose(sc, [0, 0, 0, 1, 0, 1])
-    row = dict(head=0, measurement="x", prescribed=1.0, achieved=1.0, error=0.0, error_std=0.0, drift_held_std=0.0,
-               inside_mm=1.0, outside_shape_mm=0.1, binding_error=0.2, binding_error_std=0.1, seconds=0.1, converged=True)
+    row = dict(regime="single", head=0, measurement="x", prescribed=1.0, achieved=1.0, error=0.0, error_std=0.0,
+               joint_error_std=0.05, drift_held_std=0.0, max_abs_w=1.0, at_bound=False, inside_mm=1.0,
+               outside_shape_mm=0.1, binding_error=0.2, binding_error_std=0.1, seconds=0.1, converged=True)
     rows = [{**row, "outside_mm": 0.0, "mask_edit": False}] * 3 + [{**row, "outside_mm": 0.7, "mask_edit": True}] * 2
     s = summarise(rows)
     assert s["median_outside_over_inside_small_parts"] == 0.0 and s["edits_small_parts"] == 3
     assert abs(s["median_outside_over_inside_mask"] - 0.7) < 1e-12
     assert abs(s["median_outside_shape_over_inside_mask"] - 0.1) < 1e-12 and s["median_binding_error_std"] == 0.1
+    assert s["by_regime"]["single"]["edits"] == 5 and s["by_regime"]["single"]["mean_joint_error_std"] == 0.05
 
 
 def test_correlated_edit_meets_its_request_first(bound, data, ms):
@@ -408,3 +427,35 @@ def test_correlated_edit_meets_its_request_first(bound, data, ms):
     assert max(errs) < 1e-3, errs
     assert max(errs_old) > 10 * max(errs)        # the weighted steps overshoot on these edits
     assert np.median(moved) > 0.7, moved
+
+
+def test_edit_plan_regimes_and_the_target_ranking(ms):
+    """The random edits' regimes (the same plan for every method) and the target's test: against
+    each baseline, the best of our variants with equal or lower off-part movement."""
+    from pipeline.measure.compare import edit_plan
+
+    names = [m.name for m in ms.measurements]
+    plan = edit_plan(ms, names, n_starts=5, n_edits=40, seed=3)
+    assert plan == edit_plan(ms, names, n_starts=5, n_edits=40, seed=3)          # reproducible
+    assert [p[0] for p in plan[:4]] == list(REGIMES)
+    M = ms.measurements
+    for reg, h, req in plan:
+        k, lo, hi = REGIMES[reg]
+        assert 0 <= h < 5 and len(req) <= k and all(lo <= abs(z) <= hi for _, z in req)
+        js = [j for j, _ in req]
+        assert all(set(M[j].parts) & set(M[js[0]].parts) for j in js)              # three of one part
+        assert not any(a in M[b].of for a in js for b in js)                        # never an index and its terms
+    assert max(len(req) for r, _, req in plan if r.startswith("three")) == 3
+
+    def s(err, off):
+        x = {"mean_error_std": err, "mean_joint_error_std": err, "median_outside_over_inside_small_parts": off}
+        return {"by_regime": {"single": x}}
+
+    rk = ranking({"ours local": s(0.2, 0.0), "ours global": s(0.1, 0.3), "global PCA": s(0.15, 0.8),
+                  "SPLOCS": s(0.15, 0.2)})["single"]
+    v = rk["mean_error_std"]
+    assert v["global PCA"]["verdict"] == "lower" and v["global PCA"]["ours"] == ["ours global", 0.1]
+    assert v["SPLOCS"]["verdict"] == "higher" and v["SPLOCS"]["ours"][0] == "ours local"   # global moves more
+    assert not rk["met"]
+    rk = ranking({"ours local": s(0.10005, 0.0), "global PCA": s(0.1, 0.8)})["single"]
+    assert rk["mean_error_std"]["global PCA"]["verdict"] == "tie" and rk["met"] and not rk["strict"]

@@ -197,11 +197,17 @@ def write_binding_report(path, group: str, ms, res, space, model_ks, edits=(), e
                       + f" (heat 0..{np.linalg.norm(r.vertices - r.start, axis=1).max():.2f} mm)")
                      for r, _ in items[:6]], width=420)
     if comparison:
-        rep.section(f"Random edits on the held-out heads: ours against the baselines")
-        rep.text("Same edits for every method (held-out head, selected measurement, change in +-[0.25, 1.5] std), "
-                 "same binding code and solver; movement inside the measurement's part cores vs outside every edited "
-                 "part's region and rings (face vertices).")
-        rep.table(pd.DataFrame([{"method": k, **summarise(v)} for k, v in comparison.items()]))
+        from .compare import REGIMES, ranking
+
+        rep.section("Random edits on the held-out heads: ours against the baselines")
+        rep.text("Same edits for every method (held-out head; one selected measurement or three of one part, each "
+                 "changed by +-[0.25, 1.5] or +-[1.5, 3.5] training std: " + ", ".join(REGIMES) + "), same binding "
+                 "code, held set and solver. Errors in std: request = largest |achieved - prescribed| of the requested "
+                 "measurements, whole vector = RMS over the selected measurements (request, propagated targets, the "
+                 "rest kept); off-part = outside / inside movement of edits of eye/nose/mouth/ear measurements.")
+        summ = {k: summarise(v) for k, v in comparison.items()}
+        rep.table(regime_table(summ), float_format="{:.4f}")
+        rep.table(ranking_table(ranking(summ)))
         rep.matplotlib(comparison_figure(comparison), caption="random edits per method", width=1200)
     bench_comparison(rep)
     rep.section("Measurement definitions")
@@ -213,33 +219,62 @@ def write_binding_report(path, group: str, ms, res, space, model_ks, edits=(), e
 BENCH_DIR = Path(__file__).resolve().parents[2] / "reports" / "bench"
 
 
+RANK_COLUMNS = {"mean_error_std": "request", "mean_joint_error_std": "whole vector"}
+
+
+def regime_table(summary: dict) -> pd.DataFrame:
+    """Per regime and method: mean request error, mean whole-vector error (std), held drift,
+    share at the bound, off-part movement (small-part edits), seconds per edit."""
+    keys = {"mean_error_std": "request error (std, mean)", "mean_joint_error_std": "whole vector (std, mean)",
+            "median_drift_held_std": "drift held (std)", "share_at_bound": "at bound",
+            "median_outside_over_inside_small_parts": "off-part (small parts)", "median_seconds": "s / edit"}
+    rows = [{"regime": q, "method": k, **{v: x.get(c, float("nan")) for c, v in keys.items()}}
+            for k, s in summary.items() for q, x in s.get("by_regime", {}).items()]
+    return pd.DataFrame(rows).sort_values(["regime", "method"], kind="stable") if rows else pd.DataFrame()
+
+
+def ranking_table(rank: dict) -> pd.DataFrame:
+    """``compare.ranking`` as rows: regime, error, per baseline the verdict of the best of our
+    variants with equal or lower off-part movement."""
+    rows = []
+    for q, R in rank.items():
+        for key, name in RANK_COLUMNS.items():
+            rows.append({"regime": q, "error": name, **{b: f"{v['verdict']}: {v['ours'][0]} {v['ours'][1]:.4f} vs "
+                                                          f"{v['baseline']:.4f}" for b, v in R[key].items()},
+                         "met (lower or tie)": "yes" if R["met"] else "no"})
+    return pd.DataFrame(rows)
+
+
 def bench_comparison(rep, bench_dir: Path = BENCH_DIR) -> bool:
-    """The 1,000-edit comparison of ``scripts/bench_measure.py`` (thesis Fig. 4.17: synthetic groups
-    of 60 heads, REPORT_SEED, every method with the same binding and solver) as a report section:
-    its summary table and plots per bench group, read from ``bench_dir/measure.json`` and
-    ``measure_<group>.png``. A demo group has too few heads for 1,000 meaningful edits, so the
-    report shows the committed benchmark beside its own random edits. False (and a note) when the
-    benchmark files are not there (an installed package without the repository's reports)."""
+    """The 1,000-edit comparison of ``scripts/bench_measure.py`` (thesis Fig. 4.17 and beyond:
+    synthetic groups of 60 heads, REPORT_SEED, every method with the same binding and solver, in
+    four regimes) as a report section: per bench group the target's verdicts, the per-regime
+    table and the plots, read from ``bench_dir/measure.json`` and ``measure_<group>.png``. A demo
+    group has too few heads for 1,000 meaningful edits, so the report shows the benchmark beside
+    its own random edits. False (and a note) when the benchmark files are not there (an installed
+    package without the repository's reports, or a benchmark of an older layout)."""
     path = Path(bench_dir) / "measure.json"
     rep.section("1,000 random edits per method (scripts/bench_measure.py)")
     if not path.exists():
         rep.text(f"{path}: not found (the benchmark's results live in the repository's reports/bench).")
         return False
     res = json.loads(path.read_text())
+    if "regimes" not in res:
+        rep.text(f"{path}: an older benchmark layout (no edit regimes); rerun scripts/bench_measure.py.")
+        return False
     rep.text(f"{res['edits']} random edits per group on {res['n_val']} held-out heads of synthetic groups of "
-             f"{res['n']} heads (REPORT_SEED), the same binding code and Gauss-Newton solver for every method; "
-             "errors in mm or deg after 1 step and at the stop (<= 3 steps), drift of the held measurements in std, "
-             "outside/inside movement for edits of eye/nose/mouth/ear measurements and of facial-mask ones "
-             "(beyond each piece's own shift). Full tables: reports/bench/measure.md.")
-    keys = {"median_error_step1": "error after 1 step", "median_error": "achieved error", "p95_error": "p95 error",
-            "median_drift_held_std": "drift held (std)", "median_outside_over_inside_small_parts": "outside/inside small parts",
-            "median_outside_shape_over_inside_mask": "outside/inside mask (beyond shift)", "median_seconds": "s / edit"}
+             f"{res['n']} heads (REPORT_SEED), the same binding code, held set and Gauss-Newton solver for every "
+             f"method, hold weight per method chosen on DEV_SEED; regimes: " + "; ".join(
+                 f"{q}: {k} measurement(s), +-[{lo}, {hi}] std" for q, (k, lo, hi) in res["regimes"].items())
+             + ". The target (ours has the lowest achieved error at equal or lower off-part movement), per baseline: "
+             "the best of our variants that moves outside its part no more than the baseline. Full tables: "
+             "reports/bench/measure.md.")
     for g, r in res["groups"].items():
-        rows = [{"method": k, **{v: s.get(q, float("nan")) for q, v in keys.items()}} for k, s in r["summary"].items()]
         rep.text(f"Group '{g}' ({r['n_train']} training / {r['n_val']} held-out heads, {len(r['selected'])} selected "
                  f"measurements):")
-        rep.table(pd.DataFrame(rows), float_format="{:.4f}")
-        png = Path(bench_dir) / f"measure_{g.replace(' ', '_')}.png"
+        rep.table(ranking_table(r["ranking"]))
+        rep.table(regime_table(r["summary"]), float_format="{:.4f}")
+        png = Path(bench_dir) / r.get("plot", f"measure_{g.replace(' ', '_')}.png")
         if png.exists():
             rep.image(png, caption=f"{res['edits']} random edits per method, group '{g}'", width=1200)
     return True
