@@ -225,7 +225,7 @@ def run_chain(scan: Path, work: Path, exe: str, stages, timeout: float, resume: 
             cmd = [exe, stage, str(prev / "status.json"), "--out", str(out), "--id", sid, "--record-failure", "-q"]
         done = work / f"{stage}.json"
         if resume and done.exists() and _status(out).get("ok"):
-            r = json.loads(done.read_text())      # measured by an earlier run of this chain
+            r = dict(json.loads(done.read_text()), resumed=True)      # measured by an earlier run of this chain
         else:
             r = run_stage(cmd, work / f"{stage}.log", timeout, run_stage_nice)
         st = _status(out)
@@ -275,13 +275,15 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=float, nargs="+", default=[0.1, 0.5, 1, 2, 5], help="M vertices")
     ap.add_argument("--stages", nargs="+", default=["clean", "landmarks", "wrap", "texture"])
-    ap.add_argument("--baseline-rev", default="7ae3f19",
-                    help="the landed revision to compare against (default: session 7's array repair; cad767a: the "
-                         "clean with pymeshlab's repair filters)")
+    ap.add_argument("--baseline-rev", default="14812ab",
+                    help="the landed revision to compare against (default: session 8's start, the array repair at "
+                         "full resolution; 7ae3f19: session 7's; cad767a: the clean with pymeshlab's repair filters)")
     ap.add_argument("--baseline-sizes", type=float, nargs="*", default=[0.1, 0.5, 1, 2, 5],
                     help="sizes (M) at which the landed chain runs too, back to back with the new one")
     ap.add_argument("--baseline-stages", nargs="+", default=["clean"],
                     help="the stages the landed chain runs (the ones whose code differs)")
+    ap.add_argument("--baseline-chain-sizes", type=float, nargs="*", default=[5],
+                    help="sizes (M) at which the landed code runs the whole chain (--stages), beside the new one")
     ap.add_argument("--landed-json", default=None,
                     help="an earlier scale.json of the landed code: its rows fill in the landed figures at sizes "
                          "not rerun here (marked as such)")
@@ -317,7 +319,8 @@ def main(argv=None) -> int:
                 if k not in row["new"] and k in landed[s]:
                     row["new"][k] = dict(landed[s][k], earlier_run=True)
         if base_exe and s in args.baseline_sizes:
-            row["baseline"] = run_chain(probes[s], work / f"base_{s:g}M", base_exe, args.baseline_stages, args.timeout,
+            bstages = args.stages if s in (args.baseline_chain_sizes or []) else args.baseline_stages
+            row["baseline"] = run_chain(probes[s], work / f"base_{s:g}M", base_exe, bstages, args.timeout,
                                         args.resume)
         elif landed is not None and s in landed:
             row["baseline"] = {k: v for k, v in landed[s].items() if k in args.baseline_stages}
@@ -421,13 +424,16 @@ def table(result) -> str:
              "from `/usr/bin/time -v`, peak RSS also from a 0.25 s psutil sampling of the process tree (the larger "
              f"is shown). Machine: {result.get('nproc')} cores shared by 6 developers and the lead's builds; the "
              f"1-minute load average during the stages was {min(load, default=0):.1f}-{max(load, default=0):.1f} "
-             "(column 'load'): wall times are inflated by the load, CPU seconds are the comparable cost. Above 500k "
-             "clean vertices clean writes a decimated working copy that landmarks and wrap read; texture bakes from "
-             "the full-resolution mesh.", "",
-             "## New chain (wall s / CPU s / peak MB per stage)", "",
-             "Cells marked * were not rerun in this run (`--chain-sizes`): the figures of the earlier run of the "
-             "landed code (`--landed-json`), whose stage code and input (the 500k working copy above 500k) are the "
-             "same; totals include them.", ""]
+             "(column 'load'): wall times are inflated by the load, CPU seconds are the comparable cost (every stage is "
+             "one process on one core). Above 500k scan vertices the new clean decimates first and repairs the "
+             "500k working copy (`pipeline/clean/large.py`), which landmarks and wrap read and whose defects "
+             "'defects left' counts; texture bakes from the full-resolution mesh (merged, bad faces and floating "
+             "components removed). The landed clean repaired the full resolution and decimated after.", "",
+             "## New chain (wall s / CPU s / peak MB per stage)", ""]
+    if any(v.get("earlier_run") for r in rows for v in r["new"].values()):
+        lines += ["Cells marked * were not rerun in this run (`--chain-sizes`): the figures of the earlier run of the "
+                  "landed code (`--landed-json`), whose stage code and input (the 500k working copy above 500k) are "
+                  "the same; totals include them.", ""]
     hdr = ("| vertices | " + " | ".join(stages) + " | total wall s | total CPU s | peak MB | load | working copy | "
            "defects left after clean |")
     lines += [hdr, "|" + "---|" * (hdr.count("|") - 1)]
@@ -443,15 +449,22 @@ def table(result) -> str:
     base_stages = result.get("baseline_stages", stages)
     cmp_rows = [r for r in rows if r.get("baseline")]
     if cmp_rows:
-        lines += ["", f"## Landed (`{rev}`) beside new, {', '.join(base_stages)} (wall s / CPU s / peak MB)", "",
-                  "| vertices | stage | landed | new | CPU new/landed | peak MB new/landed | landed run | "
+        lines += ["", f"## Landed (`{rev}`) beside new, run back to back (wall s / CPU s / peak MB)", "",
+                  "| vertices | stage | landed | new | CPU new/landed | peak MB new/landed | landed measured | "
                   "defects left landed | defects left new |", "|---|---|---|---|---|---|---|---|---|"]
         for r in cmp_rows:
-            for s in base_stages:
+            for s in stages + ["total"]:
                 a, b = r["baseline"].get(s), r["new"].get(s)
+                if s == "total" and len(r["baseline"]) > 1 and all(k in r["new"] for k in r["baseline"]):
+                    a, b = ({"seconds": sum(v["seconds"] for v in c.values()),
+                             "cpu_seconds": sum(v["cpu_seconds"] for v in c.values()),
+                             "peak_rss_mb": max(v["peak_rss_mb"] for v in c.values())}
+                            for c in (r["baseline"], {k: r["new"][k] for k in r["baseline"]}))
                 if not a or not b:
                     continue
-                src = "earlier run (same code)" if r.get("baseline_from") else "back to back"
+                src = ("earlier run (same code)" if r.get("baseline_from") else
+                       "same session, before (--resume)" if a.get("resumed") or (s == "total" and any(
+                           v.get("resumed") for v in r["baseline"].values())) else "back to back")
                 lines.append(f"| {r['n_vertices_raw'] / 1e6:.2f} M | {s} | {_cell(a)} | {_cell(b)} | "
                              f"{b['cpu_seconds'] / max(a['cpu_seconds'], 1e-9):.2f} | "
                              f"{b['peak_rss_mb'] / max(a['peak_rss_mb'], 1):.2f} | {src} | "
@@ -492,13 +505,23 @@ def table(result) -> str:
         ld = np.mean([v.get("load_mean", 0) for v in b["new"].values()])
         lines += ["", f"Target at {t['size_m']:g} M, clean -> texture: <= {t['total_seconds']} s wall and <= "
                   f"{t['peak_rss_mb']} MB: {b['new_total_seconds']:.0f} s wall ({b['new_total_cpu_seconds']:.0f} s CPU) "
-                  f"at load {ld:.1f}, {b['new_peak_rss_mb']} MB."]
+                  f"at load {ld:.1f}, {b['new_peak_rss_mb']} MB"
+                  + (f" (landed `{rev}` in the same run: {b['baseline_total_seconds']:.0f} s wall, "
+                     f"{b['baseline_total_cpu_seconds']:.0f} s CPU, {b['baseline_peak_rss_mb']} MB)"
+                     if len(b.get("baseline", {})) == len(stages) else "")
+                  + f". Every stage is one process on one core, so on a quiet machine its wall time is its CPU "
+                  f"time plus file reads: {b['new_total_cpu_seconds']:.0f} s CPU for the chain "
+                  + ("is under" if b['new_total_cpu_seconds'] < t['total_seconds'] else "is NOT under")
+                  + f" the {t['total_seconds']} s target; the peak memory "
+                  + ("is under" if b['new_peak_rss_mb'] <= t['peak_rss_mb'] else "is NOT under") + " the 4 GB target."]
     lines += ["", "Growth exponents b (cost ~ n^b between consecutive sizes; 1.0 = linear), CPU seconds and peak RSS:", ""]
     steps_ = [f"{a['n_vertices_raw'] / 1e6:.1f}->{b['n_vertices_raw'] / 1e6:.1f} M" for a, b in zip(rows, rows[1:])]
     lines += ["| stage | CPU time (" + ", ".join(steps_) + ") | memory |", "|---|---|---|"]
 
     def val(r, key, s, what):
         if s == "total":
+            if not all(k in (r.get(key) or {}) for k in stages):   # totals of different stage sets
+                return None
             return r.get(f"{key}_total_cpu_seconds") if what == "cpu" else r.get(f"{key}_peak_rss_mb")
         v = (r.get(key) or {}).get(s)
         return None if v is None else (v["cpu_seconds"] if what == "cpu" else v["peak_rss_mb"])
@@ -513,52 +536,57 @@ def table(result) -> str:
             continue
         lines.append(f"| {label} | {', '.join('-' if x is None else str(x) for x in ct)} | "
                      f"{', '.join('-' if x is None else str(x) for x in cm)} |")
+    full = [r for r in rows if all(k in r["new"] for k in stages)]
+    if len(full) >= 2:
+        a, b = full[0], full[-1]
+        lines += ["", f"Between the sizes with the whole chain ({a['n_vertices_raw'] / 1e6:.2f} -> "
+                  f"{b['n_vertices_raw'] / 1e6:.2f} M, 40x the vertices), new: "
+                  + ", ".join(f"{k} CPU b = {exponent(a['n_vertices_raw'], b['n_vertices_raw'], val(a, 'new', k, 'cpu'), val(b, 'new', k, 'cpu'))}, "
+                              f"memory b = {exponent(a['n_vertices_raw'], b['n_vertices_raw'], val(a, 'new', k, 'mem'), val(b, 'new', k, 'mem'))}"
+                              for k in stages + ["total"]) + "."]
     lines += ["", PROFILE_NOTES]
     return "\n".join(lines) + "\n"
 
 
-PROFILE_NOTES = """## What changed in clean, and why (session 8)
+PROFILE_NOTES = """## What changed, and why (session 8, issue 17 item 4)
 
-* **Landed** (`7ae3f19`, the array repair of session 7; earlier history: `cad767a` with pymeshlab's
-  filters, 262 s CPU / 4829 MB at 5 M): 250 s CPU / 4075 MB at 5 M; `count_defects` before + after 58 s,
-  the edge sort once or twice per repair pass (non-manifold 52 s over 3 passes), 59 s of system time.
-* **One edge sort per clean** (`repair.edge_arrays`): the faces' edges are sorted once, after the bad-face
-  step; `steps.ScanArrays` keeps `(ue, inv, count)` up to date through every later change (faces removed:
-  a gather + `np.bincount`; added by hole filling: `np.searchsorted` of the new edges in the sorted list;
-  flipped: the face's three edge ids reversed; vertices renumbered: a monotone map keeps the order), and the
-  derived counts (`topology_from`) are computed when a step asks. The non-manifold passes, components,
-  hole closing, orientation, the several-heads check and both defect counts share it.
-* **`qa_before` from the first repair pass** (`repair._repair_elements`): exact duplicate vertices from
-  `merge_vertices`' own sort, degenerate and duplicate faces from `remove_bad_faces` (judged on exact
-  duplicates as `count_defects` judges them), the rest (`topology_counts`) on the shared topology: no
-  second vertex sort, face sort or edge sort. **`qa_after`** (`_count_after`): the vertex and face checks
-  kept (a sort each), the rest from the final topology and the components the several-heads check found.
-* Vertex components from two edges per face (1 M: 2.70 -> 0.87 s CPU, same labels); the loop's sliver check
-  on the faces hole filling made only; unit detection on int32 faces; the working copy's manifold/pinhole
-  loop on `ScanArrays` (one sort instead of one per pass).
-* **Memory churn**: at 5 M the clean above took 127 s user + 104 s system time: glibc `mmap`s every large
-  temporary and returns it on `free`, so each new one faults in zeroed pages. `clean.cli.keep_freed_memory`
-  (`mallopt` M_MMAP_THRESHOLD 1 GB, M_TRIM_THRESHOLD 2 GB, in the `scan3dmm clean` process): 1 M probe
-  system time 6.6 -> 1.5 s, user the same, peak RSS 569 -> 556 MB.
-* **Same output**: 3 demo scans (seed 0, s000-s002): `clean.ply`, the 30k `working.ply` and every
-  `qa_before`/`qa_after` count byte-identical to the landed clean, so the landmark errors are unchanged.
-  At 5 M: 1 component, 3 holes, neck 853.4 mm, 0 defects, as landed.
-* **5 M clean, one `scan3dmm clean` each (niced, shared machine; CPU = user + sys)**: landed 250 s CPU /
-  4075 MB (earlier run); one edge sort + counts from the repair, default malloc: 231 s CPU (127 + 104) /
-  4072 MB at load 9.3; + malloc reuse kept to the end: 143 s / 6698 MB; + `malloc_trim` between phases:
-  138 s / 6245 MB; + default thresholds restored after the repair (the committed code, the table above):
-  135 s CPU (111 + 24), 176 s wall, 5253 MB. The repair phase peaks at 2857 MB in all of them; the peak is in
-  the write + working-copy phase (trimesh copy, PLY export, fast-simplification, colour lookup).
-  The 0.1-2 M `new` rows ran with the malloc reuse kept to the end (before the restore after the repair);
-  the 0.1 M later stages and the landed chain's later stages are the earlier run's (marked *).
-* **Target** (5 M clean -> texture <= 180 s wall, <= 4 GB): NOT met: clean alone 176 s wall at load ~5,
-  its peak 5.25 GB with the malloc reuse (4.07 GB without it, at 231 s CPU); texture (not clean's code) 78 s
-  CPU / 3924 MB in this run. Left: the write and working-copy phase (~45 s CPU, the peak): write the PLY from
-  the arrays without trimesh, decimate from the arrays, and find what the heap keeps there.
-* Issue 16: `geometry.topology` has no edge topology; its `components(vertex_adjacency(F))` gives the
-  same labels as `geometry.topology.vertex_components` (was `repair.vertex_components`) but at 2 M vertices 5.52 s / 499 MB traced against 1.09 s /
-  251 MB, and `boundary_loops` (a Python walk over every face) 15.2 s at 1 M against 2.8 s for
-  `repair.boundary_loop_stats`: clean keeps its own (one place each, in `clean/repair.py`).
+* **Landed** (`14812ab`, session 8's start): clean repaired all 5 M vertices (the array repair of
+  `clean/steps.py`: one edge sort, counts from the repair), then decimated the clean mesh to the 500k
+  working copy; 144-231 s CPU and 4.1 GB at 5 M depending on the load (the system time of glibc's fresh
+  pages for every large temporary: 104 s of 231 at load 9). The texture stage built
+  `face.surface.ScanSurface` on the 5 M clean mesh: its boundary faces by `np.unique(axis=0)` over 30 M
+  edge rows and three more copies of the mesh: 68-78 s CPU, 3.9-4.0 GB.
+* **Decimate first** (`pipeline/clean/large.py`): above `working_max_vertices` (500k) scan vertices, the
+  full resolution gets only what the texture bake and the decimation need, vectorised: unit, vertices at
+  one position merged (a crack of duplicated vertices would stay a crack in the copy), degenerate and
+  duplicate faces removed, floating components removed (the clean rule), the several-heads policy; its
+  `qa_before` is counted as at normal size (the same numbers: the demo scans through this path at a 30k
+  threshold give the normal path's `qa_before` exactly). Then quadric edge collapse to 500k and the whole
+  repair (`repair.repair_arrays`: non-manifold faces, components, holes at the 1 mm scale, orientation,
+  outward) on the copy, which `qa_after` counts (`metrics.qa_after_mesh`: `working.ply`). Not done at full
+  resolution (recorded in `metrics.full_resolution`): faces on non-manifold elements, hole closing,
+  orientation: the bake takes each texel's closest scan point within 3 mm, which they do not change but
+  at a small hole's rim (its texels take the rim's colour).
+* **Decimation in slabs** (`working._decimate_slabs`): fast-simplification holds ~290 bytes per face
+  (quadric, face and reference records, C++ globals kept until the process ends): 2.85 GB at 10 M faces,
+  the clean's peak (4.4 GB) in one pass. Above 2.5 M faces the faces are cut into slabs of equal count
+  along the longest axis, each decimated to its share of 2x the target with its open border kept
+  (`preserve_border`: the cut's vertices keep their exact positions), joined by merging the cut's
+  vertices, then one pass over the joined ~1 M vertices to the target: 5 M clean peak 4.4 -> 2.5-2.8 GB
+  (now the full-resolution count's edge sort, `full_count_before`), decimation 31-40 s CPU either way
+  (one run each at load ~5; 32 s in the run above).
+* **Texture** (`wrap.texture.scan_index`): the bake's closest-point index and boundary-face mask as
+  `ScanSurface(boundary_rings=0)` gave them (same float32-rounded positions, same faces: identical
+  mask and closest points on a demo clean mesh, `tests/test_textures.py` unchanged), the boundary edges
+  from one 1-D sort of int64 edge keys (`clean.repair.edge_arrays`), built before the BVH so the sort's
+  temporaries are freed first; no face normals, no extra copies.
+* **Normal size** (<= 500k vertices): the same steps in the same order (`repair.clean_scan` split into
+  `read_scan`, `scan_unit`, `repair_arrays`, `scan_info`): in this run the 0.1 M and 0.5 M probes' `clean.ply`
+  and `thumbnail.png` are byte-identical to the landed clean's and their `qa_before`/`qa_after` equal; at 1, 2
+  and 5 M `qa_before` equals the landed (full-resolution) count.
+* **Left**: at 5 M the clean's CPU is the decimation (~40 s: 4.5 M collapses), the full-resolution merge
+  (kd-tree of 5 M points, ~10 s), bad faces (~8 s) and the raw count (`qa_before`: one edge sort, ~12 s);
+  a textured scan of 5 M vertices still writes its full-resolution OBJ as text (the probe is vertex-coloured).
 """
 
 

@@ -239,9 +239,9 @@ def register(sub) -> None:
     p.add_argument("--min-component-fraction", type=float, default=0.1,
                    help="remove components whose size is below this fraction of the largest")
     p.add_argument("--reuse-heap", action="store_true",
-                   help="let malloc reuse freed memory for the repair's large arrays: at 5 M vertices ~40 %% less "
-                        "CPU (system time 104 -> 24 s) but peak memory 5.3 GB instead of 4.1 GB "
-                        "(reports/bench/scale.md); off by default, so the memory a job requests holds")
+                   help="let malloc reuse freed memory for the repair's large arrays (measured when the whole 5 M "
+                        "scan was repaired, before the decimate-first path: system time 104 -> 24 s but peak "
+                        "memory 5.3 GB instead of 4.1 GB); off by default, so the memory a job requests holds")
     p.add_argument("--working-max-vertices", type=int, default=None,
                    help="above this many scan vertices decimate first and repair the decimated working copy that "
                         "landmarks and wrap read (default 500000; 0: never); the texture bake reads the "
