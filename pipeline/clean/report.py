@@ -20,7 +20,7 @@ def qa_table(statuses: list[Path]) -> pd.DataFrame:
             m = st.metrics
             row.update({"unit": m["unit"], "to_mm": m["to_mm"], "vertices_raw": m["n_vertices_raw"],
                         "vertices": m["n_vertices"],
-                        # a large scan's decimated copy for landmarks and wrap (clean/working.py)
+                        # a large scan's repaired, decimated copy for landmarks and wrap (clean/large.py)
                         "working copy vertices": (m.get("working_copy") or {}).get("n_vertices", "-")})
             for k in DEFECTS:
                 row[f"{k} before"] = m["qa_before"].get(k, 0)
@@ -52,9 +52,10 @@ def clean_report(statuses: list[Path], out: Path, title: str = "Cleaning report"
         rep.table(summ)
         rep.text("Holes after cleaning are the neck opening and holes longer than the closing limit; "
                  "'small_holes' counts those below the limit, which cleaning closes.")
-        rep.text(f"Scans above {WORKING_MAX_VERTICES:,} clean vertices (the default) get a decimated working copy "
-                 "(vertex clustering, 'working copy vertices') that the landmark and wrap stages read; the "
-                 "texture bake reads the full-resolution clean mesh.")
+        rep.text(f"Scans above {WORKING_MAX_VERTICES:,} vertices (the default) are decimated first (quadric edge "
+                 "collapse) and repaired at that resolution: their 'after' counts are those of the repaired working "
+                 "copy ('working copy vertices'), which the landmark and wrap stages read; the texture bake reads "
+                 "the full-resolution mesh ('vertices': merged, bad faces and floating components removed).")
         rep.section("Units detected")
         rep.table(ok.groupby("unit").size().reset_index(name="scans"))
         rep.section("Per scan")
