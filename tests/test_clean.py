@@ -380,3 +380,31 @@ def test_two_heads_above_the_working_threshold(tmp_path, policy):
         mesh = load_mesh(tmp_path / "out" / name)
         assert np.ptp(mesh.vertices[:, 0]) == pytest.approx(np.ptp(V[:, 0]), rel=0.02), name
         assert abs(mesh.vertices[:, 0].mean() - V[:, 0].mean()) < 20, name
+
+
+def test_decimation_in_slabs_joins_the_cuts(cleaned, monkeypatch):
+    """The working copy's decimation in slabs (``working._decimate_slabs``, used above 2.5 M faces;
+    forced here at 60k faces on a normal-size clean scan of ~120k vertices, 4 slabs, to 20k): the slabs are joined again at
+    their cuts (no boundary the single-pass decimation does not have), the vertex count is the
+    target's, and the copy stays on the scan's surface."""
+    from pipeline.clean import working
+    from pipeline.geometry.closest import closest_points
+
+    st, folder = cleaned["s000"]
+    mesh = load_mesh(folder / st.outputs["mesh"])
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    one = working.decimate(V, F, 20_000)
+    monkeypatch.setattr(working, "SLAB_FACES", 60_000)
+    monkeypatch.setattr(working, "SLAB_PASS_FACTOR", 2)     # slabs to 40k, then one pass to 20k
+    calls = []
+    slabs = working._decimate_slabs
+    monkeypatch.setattr(working, "_decimate_slabs", lambda *a: calls.append(len(a[1])) or slabs(*a))
+    Vs, Fs, _ = working.decimate(V, F, 20_000)
+    assert calls == [len(F)] and 18_000 <= len(Vs) <= 21_000
+    q1 = count_defects(one[0], one[1], max_hole_mm=60.0)
+    qs = count_defects(Vs, Fs, max_hole_mm=60.0)
+    # a cut left open would add boundary loops (at 6x fewer vertices a tiny hole can close: <=)
+    assert 0 < qs["holes"] <= q1["holes"] and qs["components"] == q1["components"]
+    assert qs["duplicate_vertices"] == 0 and qs["duplicate_faces"] == 0
+    d = closest_points(Vs, V, F)[0]
+    assert d.max() < 1.0 and d.mean() < 0.05, (d.max(), d.mean())

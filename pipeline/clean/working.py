@@ -41,6 +41,7 @@ WORKING_NAME = "working.ply"
 
 
 SLAB_FACES = 2_500_000   # faces per decimation slab: ~0.7 GB of the decimator's structures
+SLAB_PASS_FACTOR = 4     # the slabs are decimated to this many times the target, the final pass does the rest
 
 
 def decimate(V: np.ndarray, F: np.ndarray, max_vertices: int = WORKING_MAX_VERTICES
@@ -51,14 +52,16 @@ def decimate(V: np.ndarray, F: np.ndarray, max_vertices: int = WORKING_MAX_VERTI
     ``(vertices float64, faces int64, folded faces dropped)``; the caller repairs the rest
     (``repair.repair_arrays``: non-manifold faces and the pinholes they leave).
 
-    Above ``SLAB_FACES`` faces the mesh is decimated in slabs first (``_decimate_slabs``): the
-    decimator holds ~290 bytes per face (its quadric, face and reference records, ~2.9 GB at
-    10 M faces), which would be most of a 5 M-vertex clean's memory; in slabs it holds one slab's."""
+    Above ``SLAB_FACES`` faces, when the slabs' pass would at least halve the mesh (to
+    ``SLAB_PASS_FACTOR`` x the target: above 4 M vertices at the default 500k), the mesh is
+    decimated in slabs first (``_decimate_slabs``): the decimator holds ~290 bytes per face (its
+    quadric, face and reference records, ~2.9 GB at 10 M faces), which would be most of a 5 M-vertex
+    clean's memory; in slabs it holds one slab's (one pass at 4 M vertices: ~2.3 GB)."""
     import fast_simplification
 
     Vd, Fd = np.asarray(V, np.float32), np.asarray(F, np.int32)
-    if len(Fd) > SLAB_FACES:
-        Vd, Fd = _decimate_slabs(Vd, Fd, 2 * int(max_vertices))
+    if len(Fd) > SLAB_FACES and 2 * SLAB_PASS_FACTOR * int(max_vertices) < len(Vd):
+        Vd, Fd = _decimate_slabs(Vd, Fd, SLAB_PASS_FACTOR * int(max_vertices))
     reduction = 1.0 - float(max_vertices) / len(Vd)
     if reduction > 0:
         Vd, Fd = fast_simplification.simplify(Vd, Fd, target_reduction=reduction, agg=7)
