@@ -502,7 +502,8 @@ def markdown(out):
     bumps = [(k, ent) for k, ent in out["summary"].items() if "+bumps" in k and "oracle_init" in ent and "prior_only" in ent]
     if bumps:
         md += ["", "Bump rows, where the per-vertex error is (mean over the face, normal / tangential to the true "
-               "head, mm): the shape prior alone -> the wrap -> the oracle (NICP from the true head without bumps):", ""]
+               "head, mm): the shape prior alone -> the wrap -> the oracle (the new method's warp and NICP from the true head without "
+               "bumps):", ""]
         for k, ent in bumps:
             a, b, c = ent["prior_only"], ent["new"], ent["oracle_init"]
             md.append(f"- {k}: prior {a['mean']:.3f} ({a['normal_mean']:.3f} / {a['tangential_mean']:.3f}) -> wrap "

@@ -162,8 +162,12 @@ class Wrapper:
     1201 (2 heads a set, GT landmarks), off -> beta 25 mm, lambda 30: ICT neutral + bumps 0.724 ->
     0.660 mm (p95 1.615 -> 1.408), expression + bumps 0.799 -> 0.736 (1.743 -> 1.624), Surrey 0.094
     -> 0.093, but in-span ICT neutral 0.201 -> 0.215 and expression 0.223 -> 0.227 (lambda 100:
-    0.692, 0.771, 0.206, 0.224; beta 40, lambda 30: 0.680, 0.772, 0.210, 0.225). Off by default
-    (``scripts/bench_wrap.py`` runs it as ``new``; reports/bench/wrap.md).
+    0.692, 0.771, 0.206, 0.224; beta 40, lambda 30: 0.680, 0.772, 0.210, 0.225). Report seed 1202:
+    bumps 0.825 / 1.947 -> 0.755 / 1.704 and 0.784 / 1.826 -> 0.733 / 1.833 (targets 0.5 / 1.5 not
+    met; from the true head the warp + NICP reach 0.24 / 0.63: the prior's own sliding is what is
+    left), in-span ICT +0.008..0.012, Surrey -0.001, MeshMonk landmark vertices 3.10 -> 3.05 (stage
+    3.05), +0.8-2.6 s CPU a scan. Off by default (``scripts/bench_wrap.py`` runs it as ``new``;
+    reports/bench/wrap.md).
     """
 
     def __init__(self, prior_modes=100, prior_iterations=10, prior_landmark_weight=0.02, prior_landmark_iterations=4,
