@@ -81,7 +81,7 @@ def clean_large_scan(mesh, colour: dict, meta: dict, path: str, params, max_vert
         del Vd, Fd
     with S.step(mesh, "colour_copy"):
         work.vc = transfer_vertex_colours(mesh, colour, work.V)
-    _, after, head_warning = repair_arrays(work, params, path)
+    _, after, head_warning = repair_arrays(work, params, path, cut_filled_duplicates=True)
     with S.step(mesh, "full_components"):
         n_floating = S.remove_small_components(mesh, params.min_component_fraction, comps)
         del comps

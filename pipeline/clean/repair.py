@@ -432,10 +432,14 @@ def clean_arrays(mesh, colour: dict, meta: dict, path: str, params: CleanParams)
     return mesh, info, colour
 
 
-def repair_arrays(mesh, params: CleanParams, path: str) -> tuple[dict, dict, str | None]:
+def repair_arrays(mesh, params: CleanParams, path: str, cut_filled_duplicates: bool = False
+                  ) -> tuple[dict, dict, str | None]:
     """Steps 1-7 of the module docstring on ``mesh`` (``steps.ScanArrays`` in mm, changed in
     place), repeated until nothing is left to repair, then the several-heads policy and the
-    outward orientation. Returns ``(qa_before, qa_after, several-heads warning or None)``."""
+    outward orientation. Returns ``(qa_before, qa_after, several-heads warning or None)``.
+    ``cut_filled_duplicates`` (the decimated working copy, ``large.py``): a filled face that
+    repeats a face's vertex set is cut with it (``_filled_duplicates``); off at normal size, whose
+    output it would change (2 of 123k vertices on the demo probe, which had no duplicate left)."""
     from ..core.io import MeshError
     from . import steps as S
 
@@ -461,6 +465,8 @@ def repair_arrays(mesh, params: CleanParams, path: str) -> tuple[dict, dict, str
         # and no vertex moves after the merge)
         made = np.flatnonzero(~mesh.born)
         bad = np.union1d(conflicts, made[_face_areas(mesh.V, mesh.F[made]) < S.AREA_EPS_MM2])
+        if cut_filled_duplicates:
+            bad = np.union1d(bad, _filled_duplicates(mesh.F, made, len(mesh.V)))
         topo = mesh.topology()
         if len(bad) or topo["non_manifold_edges"] or topo["non_manifold_vertices"]:
             keep = np.ones(len(mesh.F), bool)
@@ -578,6 +584,24 @@ def _count_after(mesh, params: CleanParams, components=None) -> dict:
     out.update(topology_counts(V, F, mesh.topology(), params.min_component_fraction, params.max_hole_mm,
                                components=components))
     return {k: out[k] for k in QA_ORDER}
+
+
+def _filled_duplicates(F: np.ndarray, made: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Faces (both copies) whose vertex set a face made by hole filling (``made``) repeats: a lone
+    triangle's own three boundary edges are a loop below the hole limit, and filling it puts the
+    reversed triangle on top (a two-face pillow, left on the 2 M probe's decimated copy as one
+    duplicate face and one small hole). Both are cut; the gap left is then closed from its real rim
+    on the next pass."""
+    if len(made) == 0:
+        return np.zeros(0, np.int64)
+    srt = np.sort(F, axis=1).astype(np.int64)
+    n = max(int(n_vertices), 1)
+    _, pair = np.unique(srt[:, 0] * n + srt[:, 1], return_inverse=True)
+    key = pair.ravel() * n + srt[:, 2]
+    uk, cnt = np.unique(key, return_counts=True)
+    rep = uk[cnt > 1]
+    rep = rep[np.isin(rep, key[made])]
+    return np.flatnonzero(np.isin(key, rep)) if len(rep) else np.zeros(0, np.int64)
 
 
 def duplicate_face_first(F: np.ndarray, n_vertices: int) -> np.ndarray:
