@@ -132,7 +132,7 @@ def measurement_targets(model, binding: str | Path, exact_error: str | bool = "b
         first = first or (d, ms)
         for i, n in enumerate(d["names"]):
             std = float(d["std"][i])
-            if np.abs(d["directions"][i]).max() * std < DEAD_SLIDER_MM:
+            if np.linalg.norm(d["directions"][i], axis=-1).max() * std < DEAD_SLIDER_MM:
                 # e.g. a measurement whose parts have no eigenvectors: a slider a game could not move
                 why = (f"moves no vertex by {DEAD_SLIDER_MM} mm at 1 std (parts "
                        f"{'+'.join(d['parts_moved'][i]) or 'none'}): not exported")

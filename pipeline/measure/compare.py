@@ -12,7 +12,7 @@ an index of a requested one; in units of their training std), max |w|, mean vert
 inside the requested measurements' part cores and outside every edited part's region and
 transition rings (face vertices; the thesis's parts for every method, so "local" means the
 same thing everywhere), and the time of the edit. ``ranking``: per regime, whether ours has the
-lowest error among the methods with equal or more off-part movement.
+lowest error among its variants with equal or lower off-part movement than each baseline.
 """
 from __future__ import annotations
 
@@ -278,7 +278,7 @@ def ranking(summary: dict, tol: float = 0.005, tie: float = 1e-3, ours: list | N
 
 
 def comparison_figure(results: dict):
-    """Matplotlib figure (two rows): per regime the median request error and whole-vector error
+    """Matplotlib figure (two rows): per regime the mean request error and whole-vector error
     per method (log bars), the error against the off-part movement per method and regime (the
     ranking's plane: lower left is better), prescribed vs achieved change of the large single
     edits, the share of edits ending at the plausibility bound per regime, and the held drift /

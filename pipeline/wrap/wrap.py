@@ -178,7 +178,7 @@ class Wrapper:
                  refactor_fraction=None, landmark_robust_mm=None, backward_weight=None, backward_samples=20000,
                  projection_smoothness=None, projection_iterations=2, backward_point_to_plane=True,
                  relax_iterations=0, relax_reference="prior",
-                 relax_step=0.5, warp_beta_mm=None, warp_smoothness=10.0, warp_iterations=5, warp_robust_mm=2.0):
+                 relax_step=0.5, warp_beta_mm=None, warp_smoothness=30.0, warp_iterations=5, warp_robust_mm=2.0):
         self.prior_modes = prior_modes
         self.prior_iterations = prior_iterations
         self.prior_landmark_weight = prior_landmark_weight
