@@ -29,11 +29,19 @@ def edge_graph(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
 
 
 def boundary_edges(F: np.ndarray) -> np.ndarray:
-    """(B, 2) boundary edges (used by one triangle), each as (smaller, larger) vertex id, sorted."""
-    F = np.asarray(F)
-    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    uniq, cnt = np.unique(e, axis=0, return_counts=True)
-    return uniq[cnt == 1]
+    """(B, 2) boundary edges (used by one triangle), each as (smaller, larger) vertex id, sorted.
+    The edges are counted by one 1-D sort of int64 keys ``lo * n + hi`` (the same order as the
+    rows' lexicographic one): ``np.unique(axis=0)`` over the (3F, 2) rows sorts structured rows,
+    several times slower on a dense scan's tens of millions of half-edges."""
+    F = np.asarray(F, np.int64)
+    if len(F) == 0:
+        return np.zeros((0, 2), np.int64)
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    n = int(F.max()) + 1
+    key = np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1])
+    uniq, cnt = np.unique(key, return_counts=True)
+    b = uniq[cnt == 1]
+    return np.stack([b // n, b % n], axis=1)
 
 
 def boundary_vertices(F: np.ndarray, n: int) -> np.ndarray:
