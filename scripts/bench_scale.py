@@ -449,7 +449,7 @@ def table(result) -> str:
     base_stages = result.get("baseline_stages", stages)
     cmp_rows = [r for r in rows if r.get("baseline")]
     if cmp_rows:
-        lines += ["", f"## Landed (`{rev}`) beside new, run back to back (wall s / CPU s / peak MB)", "",
+        lines += ["", f"## Landed (`{rev}`) beside new (wall s / CPU s / peak MB; column 'landed measured')", "",
                   "| vertices | stage | landed | new | CPU new/landed | peak MB new/landed | landed measured | "
                   "defects left landed | defects left new |", "|---|---|---|---|---|---|---|---|---|"]
         for r in cmp_rows:
@@ -570,16 +570,32 @@ PROFILE_NOTES = """## What changed, and why (session 8, issue 17 item 4)
 * **Decimation in slabs** (`working._decimate_slabs`): fast-simplification holds ~290 bytes per face
   (quadric, face and reference records, C++ globals kept until the process ends): 2.85 GB at 10 M faces,
   the clean's peak (4.4 GB) in one pass. Above 2.5 M faces the faces are cut into slabs of equal count
-  along the longest axis, each decimated to its share of 2x the target with its open border kept
+  along the longest axis, each decimated to its share of 4x the target (`SLAB_PASS_FACTOR`) with its open border kept
   (`preserve_border`: the cut's vertices keep their exact positions), joined by merging the cut's
-  vertices, then one pass over the joined ~1 M vertices to the target: 5 M clean peak 4.4 -> 2.5-2.8 GB
-  (now the full-resolution count's edge sort, `full_count_before`), decimation 31-40 s CPU either way
-  (one run each at load ~5; 32 s in the run above).
+  vertices, then one pass over the joined ~2 M vertices to the target: 5 M clean peak 4.4 -> 2.5-2.8 GB
+  (now the full-resolution count's edge sort or the final pass, 1.2 GB at 2 M vertices), decimation
+  31-40 s CPU either way (one run each at load ~5; the step table above has this run's).
+* **Filled pillows** (`repair._filled_duplicates`, working copy only): the 2 M probe's one-pass copy came
+  out with 1 duplicate face and 1 small hole: a lone triangle's own three boundary edges were a loop below
+  the hole limit and were filled with the reversed triangle. Such a pair is now cut and the gap closed from
+  its rim (2 M: 0 defects, 3 holes). Off at normal size, where it changes the output (0.1 M probe: 2 of 123k
+  vertices) though no duplicate was left there.
+* **Downstream accuracy at 5 M** (wrap error to the demo head's ground truth on the face region, mean /
+  p95 mm; the probe is that head densified, so the ground truth holds; one chain each): normal size (0.12 M)
+  0.248 / 0.61; landed (clean full size, then decimated) 0.456 / 1.14; new with one decimation pass (4.4 GB
+  peak) 0.433 / 1.09; new in slabs to 2x the target, then one pass 0.589 / 1.57; in slabs to 4x (the committed
+  setting) 0.500 / 1.29. The working copies are all as close to the full surface (vertex to surface mean
+  0.022 mm, p99 0.073-0.078 mm); the wraps differ through the landmark stage's alignment (raw_to_base
+  translations 0.5-0.7 mm apart). One probe per variant cannot separate a slab effect from that noise: a
+  dev set of several dense scans would (not run: no time left this session).
 * **Texture** (`wrap.texture.scan_index`): the bake's closest-point index and boundary-face mask as
   `ScanSurface(boundary_rings=0)` gave them (same float32-rounded positions, same faces: identical
   mask and closest points on a demo clean mesh, `tests/test_textures.py` unchanged), the boundary edges
   from one 1-D sort of int64 edge keys (`clean.repair.edge_arrays`), built before the BVH so the sort's
   temporaries are freed first; no face normals, no extra copies.
+* **Rows of this run**: the landed rows were measured earlier in this session (`--resume`, label in the
+  table); the new 0.1 and 0.5 M rows too (the normal-size path, which no later change reaches), the new 1,
+  2 and 5 M rows with the committed code.
 * **Normal size** (<= 500k vertices): the same steps in the same order (`repair.clean_scan` split into
   `read_scan`, `scan_unit`, `repair_arrays`, `scan_info`): in this run the 0.1 M and 0.5 M probes' `clean.ply`
   and `thumbnail.png` are byte-identical to the landed clean's and their `qa_before`/`qa_after` equal; at 1, 2
