@@ -408,3 +408,26 @@ def test_decimation_in_slabs_joins_the_cuts(cleaned, monkeypatch):
     assert qs["duplicate_vertices"] == 0 and qs["duplicate_faces"] == 0
     d = closest_points(Vs, V, F)[0]
     assert d.max() < 1.0 and d.mean() < 0.05, (d.max(), d.mean())
+
+
+def test_triangle_soup_above_the_threshold_only_as_read_is_cleaned_at_full_resolution(cleaned, demo_dir, tmp_path):
+    """An STL stores 3 vertices a face: a normal-size head can be above the working-copy threshold
+    as read and far below it once its vertices are merged. It is cleaned like a normal-size scan
+    (the whole repair on ``clean.ply``, no working copy), with the clean of the same head read as
+    an indexed mesh: the same vertex and face counts and the same defects left."""
+    small, _ = cleaned["s000"]
+    src = load_mesh(next((demo_dir / "scans" / "s000").glob("scan.*")))
+    V, F = np.asarray(src.vertices), np.asarray(src.faces)
+    stl = tmp_path / "s000.stl"
+    trimesh.Trimesh(V[F].reshape(-1, 3), np.arange(3 * len(F)).reshape(-1, 3), process=False).export(stl)
+    n_soup = 3 * len(F)
+    limit = (n_soup + len(V)) // 2            # below the soup's vertex count, above the head's
+    assert len(V) < limit < n_soup
+    st = clean_one(str(stl), str(tmp_path / "out"), CleanParams(), working_max_vertices=limit)
+    assert st.ok, st.reason
+    assert "working" not in st.outputs and "working_copy" not in st.metrics and "full_resolution" not in st.metrics
+    assert st.metrics["n_vertices_raw"] == n_soup
+    ref = st.metrics["qa_after"]
+    assert all(v == 0 for k, v in ref.items() if k not in ("components", "holes", "largest_boundary_mm")), ref
+    assert ref == small.metrics["qa_after"]
+    assert st.metrics["n_vertices"] == small.metrics["n_vertices"] and st.metrics["n_faces"] == small.metrics["n_faces"]

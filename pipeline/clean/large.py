@@ -3,7 +3,7 @@
 A structured-light or photogrammetry head of 3-10 M vertices samples the surface every
 0.1-0.3 mm; the landmark stage and the wrap read a decimated working copy of it
 (``working.py``), and only the texture bake reads the full resolution. Repairing all of it
-(every step of ``repair.py`` on 5 M vertices) cost 231 s CPU and 4.1 GB, for a mesh whose
+(every step of ``repair.py`` on 5 M vertices) cost 144-231 s CPU and 4.1 GB, for a mesh whose
 topology no later stage reads. So a scan with more than ``max_vertices`` vertices is cleaned
 in two parts:
 
@@ -42,7 +42,9 @@ def clean_large_scan(mesh, colour: dict, meta: dict, path: str, params, max_vert
     """Clean a scan read by ``repair.read_scan`` with more than ``max_vertices`` vertices (module
     docstring). Returns ``(full, work, info, colour)``: the full-resolution arrays (mm, changed in
     place) and the repaired working copy (``steps.ScanArrays`` with vertex colours), the record's
-    metrics (``working_copy``, ``full_resolution``) and the colour dict of ``read_scan``."""
+    metrics (``working_copy``, ``full_resolution``) and the colour dict of ``read_scan``. A scan
+    that is above ``max_vertices`` only as read (its duplicated vertices merged, it is not: an STL
+    or unindexed OBJ) is repaired at full resolution like a normal-size scan (``work`` None)."""
     from . import steps as S
     from ..geometry.topology import vertex_components
     from .repair import MERGE_TOL_MM, QA_ORDER, edge_topology, repair_arrays, scan_info, scan_unit, topology_counts
@@ -74,6 +76,16 @@ def clean_large_scan(mesh, colour: dict, meta: dict, path: str, params, max_vert
                                       components=comps))
         del topo
         before = {k: before[k] for k in QA_ORDER}
+    if len(mesh.V) <= max_vertices:
+        # a normal-size head once merged (an STL or unindexed OBJ stores 3 vertices a face): the
+        # whole repair at full resolution, as ``repair.clean_arrays`` does; no working copy
+        del comps
+        _, after, head_warning = repair_arrays(mesh, params, path)
+        info = scan_info(mesh, colour, meta, params, n_raw, (unit, to_mm, size), before, after,
+                         [unit_note, head_warning])
+        log.info("%s: %d vertices as read, %d once merged: repaired at full resolution, no working copy",
+                 path, n_raw[0], len(mesh.V))
+        return mesh, None, info, colour
     with S.step(mesh, "decimate"):
         Vd, Fd, n_folded = decimate(mesh.V, mesh.F, max_vertices)
         work = S.ScanArrays(Vd, Fd)

@@ -6,7 +6,8 @@ puts the scan's size nearest, on a log scale, to a reference head size of 250 mm
 units are 10x apart, so the decision is safe for any head-sized object between ~80 mm and
 ~790 mm: a face-only scan (~150 mm) and a head-and-shoulders scan (~450 mm) both resolve.
 The size is the largest extent of the largest connected component's oriented bounding box, so
-floating junk far away cannot inflate it.
+floating junk far away cannot inflate it (components of the vertex positions: an STL's triangle
+soup has a vertex per face corner).
 """
 from __future__ import annotations
 
@@ -27,6 +28,12 @@ def scan_size(vertices: np.ndarray, faces: np.ndarray | None = None) -> float:
     V = np.asarray(vertices, float)
     if faces is not None and len(faces):
         F = np.asarray(faces)        # int32 as the clean arrays hold them: no int64 copy
+        if len(V) > len(F):
+            # more vertices than faces: not an indexed head surface (that has about half as many)
+            # but a triangle soup, as every STL stores it (3 vertices a face): its components are
+            # single triangles until the vertices at the same position are one
+            V, inv = np.unique(V, axis=0, return_inverse=True)
+            F = inv.reshape(-1)[F]
         ncomp, lab = vertex_components(F, len(V))
         big = np.bincount(lab[F[:, 0]], minlength=ncomp).argmax()
         used = np.zeros(len(V), bool)
