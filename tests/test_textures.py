@@ -396,3 +396,28 @@ def test_landmark_record_says_colour(form, cleaned, tmp_path):
     want = "grey" if form == "blender_missing" else "colour"
     assert st.metrics["modality"] == want and st.metrics["has_colour"] == (want == "colour")
     assert st.metrics["inner51_rms_mm"] < 5.0
+
+
+def test_bake_index_equals_the_scan_surface_it_replaces(base):
+    """``texture.scan_index`` (the bake's lean index) gives the bake what ``face.surface.ScanSurface``
+    with no boundary rings gives: the same boundary-face mask and the same closest points and
+    triangles, on the base head (open neck, eye and mouth holes) with a non-manifold fin added
+    (the full-resolution mesh of a large scan is not repaired)."""
+    import trimesh
+
+    from pipeline.face.surface import ScanSurface
+    from pipeline.wrap.texture import scan_index
+
+    V = np.asarray(base.vertices, float)
+    F = np.asarray(base.faces, np.int64)
+    a, b = F[0, 0], F[0, 1]                      # a third face on one edge: a non-manifold fin
+    V = np.vstack([V, V[a] + np.array([0.0, 0.0, 5.0])])
+    F = np.vstack([F, [a, b, len(V) - 1]])
+    mesh = trimesh.Trimesh(V, F, process=False)
+    index, on_boundary = scan_index(mesh)
+    ref = ScanSurface(V, F, boundary_rings=0)
+    assert np.array_equal(on_boundary, ref.on_boundary) and 0 < on_boundary.sum() < len(F)
+    P = V[::97] + np.random.default_rng(0).normal(0, 2.0, (len(V[::97]), 3))
+    _, tri, _, pts = index.query(P)
+    _, tri_ref, _, pts_ref = ref.index.query(P)
+    assert np.array_equal(tri, tri_ref) and np.array_equal(pts, pts_ref)

@@ -75,23 +75,16 @@ def pad_charts(img: np.ndarray, filled: np.ndarray, padding: int) -> np.ndarray:
 def scan_index(scan_mesh):
     """The bake's closest-point index on the scan and the mask of its faces touching the open
     boundary: what ``face.surface.ScanSurface(V, F, boundary_rings=0)`` gives the bake (the same
-    float32-rounded positions in ``geometry.closest.ClosestPointIndex``, the same faces), built
-    without its copies, normals and row-wise edge sort: the boundary edges (one face) come from one
-    1-D sort of int64 edge keys (``clean.repair.edge_arrays``) instead of ``np.unique(axis=0)`` over
-    the (3F, 2) edge rows, which at a 5 M-vertex scan's 30 M half-edges is most of the bake's time.
-    Returns ``(index, on_boundary)``."""
-    from ..clean.repair import edge_arrays
+    float32-rounded positions in ``geometry.closest.ClosestPointIndex``, the same faces:
+    ``face.surface.boundary_faces``), built without its copies and normals, which at a 5 M-vertex
+    scan are much of the bake's memory. Returns ``(index, on_boundary)``."""
+    from ..face.surface import boundary_faces
     from ..geometry.closest import ClosestPointIndex
 
     F = np.asarray(scan_mesh.faces)
     if len(F) == 0:
         raise ValueError("scan has no faces")
-    ue, _, cnt = edge_arrays(F)          # before the BVH: the sort's temporaries are freed first
-    on_vertex = np.zeros(len(scan_mesh.vertices), bool)
-    on_vertex[ue[cnt == 1].ravel()] = True
-    del ue, cnt
-    on_boundary = on_vertex[F].any(axis=1)
-    del on_vertex
+    on_boundary = boundary_faces(F, len(scan_mesh.vertices), 0)   # before the BVH: its temporaries freed first
     V = np.asarray(scan_mesh.vertices, np.float32).astype(float)   # as ScanSurface rounds them
     return ClosestPointIndex(V, F), on_boundary
 
