@@ -47,29 +47,17 @@ def clean_large_scan(mesh, colour: dict, meta: dict, path: str, params, max_vert
     or unindexed OBJ) is repaired at full resolution like a normal-size scan (``work`` None)."""
     from . import steps as S
     from ..geometry.topology import vertex_components
-    from .repair import MERGE_TOL_MM, QA_ORDER, edge_topology, repair_arrays, scan_info, scan_unit, topology_counts
+    from .repair import (QA_ORDER, edge_topology, merge_and_count_elements, repair_arrays, scan_info, scan_unit,
+                         topology_counts)
     from .working import WORKING_NAME, decimate, transfer_vertex_colours
 
     n_raw = (len(mesh.V), len(mesh.F))
     unit, to_mm, size, unit_note = scan_unit(mesh, params, path)
     if to_mm != 1.0:
         mesh.V *= to_mm
-    with S.step(mesh, "full_merge_vertices"):
-        referenced = np.zeros(len(mesh.V), bool)
-        referenced[mesh.F.ravel()] = True
-        unreferenced = int(len(mesh.V) - np.count_nonzero(referenced))
-        del referenced
-        S.merge_vertices(mesh, MERGE_TOL_MM)
-    with S.step(mesh, "full_bad_faces"):
-        bad = S.remove_bad_faces(mesh)
-        mesh.drop_unreferenced()
+    before = merge_and_count_elements(mesh, "full_")
+    mesh.drop_unreferenced()
     with S.step(mesh, "full_count_before"):
-        found = mesh.found
-        before = {"duplicate_vertices": found["duplicate_vertices"],
-                  # as count_defects judges them, on exact duplicates (``merge_vertices``)
-                  "degenerate_faces": bad["repeated_vertex"] + bad["zero_area"] - found["tolerance_repeated"]
-                  + found["tolerance_repeated_zero_area"],
-                  "duplicate_faces": bad["duplicate"], "unreferenced_vertices": unreferenced}
         comps = vertex_components(mesh.F, len(mesh.V))
         topo = edge_topology(mesh.F, len(mesh.V))    # not kept in ``mesh``: no later step at full size needs it
         before.update(topology_counts(mesh.V, mesh.F, topo, params.min_component_fraction, params.max_hole_mm,

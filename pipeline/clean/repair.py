@@ -519,6 +519,30 @@ def scan_info(mesh, colour: dict, meta: dict, params: CleanParams, n_raw: tuple,
     return info
 
 
+def merge_and_count_elements(mesh, prefix: str = "") -> dict:
+    """The element steps every clean starts with, and their classes of ``qa_before``: vertices at
+    the same position merged (``steps.merge_vertices``) and faces with a repeated vertex, zero
+    area or another face's vertex set removed (``steps.remove_bad_faces``), timed as steps
+    ``{prefix}merge_vertices`` and ``{prefix}bad_faces``. Returns the counts: duplicate vertices
+    (the exact ones the merge found), degenerate faces (as ``count_defects`` judges them, on
+    exact duplicates), duplicate faces, unreferenced vertices (those of the file's faces)."""
+    from . import steps as S
+
+    with S.step(mesh, f"{prefix}merge_vertices"):
+        referenced = np.zeros(len(mesh.V), bool)
+        referenced[mesh.F.ravel()] = True
+        unreferenced = int(len(mesh.V) - np.count_nonzero(referenced))
+        del referenced
+        S.merge_vertices(mesh, MERGE_TOL_MM)
+    with S.step(mesh, f"{prefix}bad_faces"):
+        bad = S.remove_bad_faces(mesh)
+    found = mesh.found
+    return {"duplicate_vertices": found["duplicate_vertices"],
+            "degenerate_faces": bad["repeated_vertex"] + bad["zero_area"] - found["tolerance_repeated"]
+            + found["tolerance_repeated_zero_area"],
+            "duplicate_faces": bad["duplicate"], "unreferenced_vertices": unreferenced}
+
+
 def _repair_elements(mesh, params: CleanParams, it: int) -> dict | None:
     """Steps 1-5 of the module docstring on the arrays (``steps``), each timed. After the first
     pass (``it`` > 0) the vertices are the merged ones and the faces the repaired ones plus hole
@@ -535,20 +559,8 @@ def _repair_elements(mesh, params: CleanParams, it: int) -> dict | None:
 
     before = None
     if it == 0:
-        with S.step(mesh, "merge_vertices"):
-            referenced = np.zeros(len(mesh.V), bool)
-            referenced[mesh.F.ravel()] = True
-            unreferenced = int(len(mesh.V) - np.count_nonzero(referenced))
-            del referenced
-            S.merge_vertices(mesh, MERGE_TOL_MM)
-        with S.step(mesh, "bad_faces"):
-            bad = S.remove_bad_faces(mesh)
+        before = merge_and_count_elements(mesh)
         with S.step(mesh, "count_before"):
-            before = {"duplicate_vertices": mesh.found["duplicate_vertices"],
-                      # as count_defects judges them, on exact duplicates (``merge_vertices``)
-                      "degenerate_faces": bad["repeated_vertex"] + bad["zero_area"] - mesh.found["tolerance_repeated"]
-                      + mesh.found["tolerance_repeated_zero_area"],
-                      "duplicate_faces": bad["duplicate"], "unreferenced_vertices": unreferenced}
             before.update(topology_counts(mesh.V, mesh.F, mesh.topology(), params.min_component_fraction,
                                           params.max_hole_mm))
             before = {k: before[k] for k in QA_ORDER}
