@@ -35,9 +35,6 @@ import numpy as np
 
 log = logging.getLogger("scan3dmm.clean")
 
-ELEMENT_CLASSES = ("duplicate_vertices", "degenerate_faces", "duplicate_faces", "unreferenced_vertices")
-
-
 def clean_large_scan(mesh, colour: dict, meta: dict, path: str, params, max_vertices: int):
     """Clean a scan read by ``repair.read_scan`` with more than ``max_vertices`` vertices (module
     docstring). Returns ``(full, work, info, colour)``: the full-resolution arrays (mm, changed in

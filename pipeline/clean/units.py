@@ -32,8 +32,10 @@ def scan_size(vertices: np.ndarray, faces: np.ndarray | None = None) -> float:
             # more vertices than faces: not an indexed head surface (that has about half as many)
             # but a triangle soup, as every STL stores it (3 vertices a face): its components are
             # single triangles until the vertices at the same position are one
-            V, inv = np.unique(V, axis=0, return_inverse=True)
-            F = inv.reshape(-1)[F]
+            from .repair import _unique_rows
+
+            first, inv = _unique_rows(V)
+            V, F = V[first], inv[F]
         ncomp, lab = vertex_components(F, len(V))
         big = np.bincount(lab[F[:, 0]], minlength=ncomp).argmax()
         used = np.zeros(len(V), bool)
