@@ -85,6 +85,26 @@ def _terminate(signum, frame):  # noqa: ARG001
     raise KeyboardInterrupt
 
 
+def _exit_if_terminated() -> None:
+    """After a SIGTERM has unwound the stage (every atomic writer's ``finally`` has removed its
+    temp file), leave without interpreter finalization: a native module whose import the signal
+    cut short (EGL, open3d, pymeshlab) can crash while being torn down, and the process then
+    ends with 1 or SIGABRT instead of 130 (seen about 1 in 25 under load). Ctrl-C and in-process
+    callers (tests) keep the normal return."""
+    import os
+
+    from .core.status import TERMINATING
+
+    if TERMINATING.is_set():
+        logging.shutdown()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(130)
+
+
 def main(argv: list[str] | None = None) -> int:
     import signal
     import threading
@@ -98,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         rc = args.func(args)
     except KeyboardInterrupt:
         print(f"scan3dmm {args.stage}: interrupted", file=sys.stderr)
+        _exit_if_terminated()
         return 130
     except PermissionError as exc:
         print(f"scan3dmm {args.stage}: error: {exc}", file=sys.stderr)
@@ -107,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
 
         if TERMINATING.is_set():
             print(f"scan3dmm {args.stage}: interrupted", file=sys.stderr)
+            _exit_if_terminated()
             return 130
         from .core.status import one_line
 
