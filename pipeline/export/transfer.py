@@ -102,10 +102,12 @@ def inverted_triangles(T0: np.ndarray, T1: np.ndarray, F: np.ndarray, Q: np.ndar
 
 
 def _factor(M: sp.spmatrix):
-    """Solver for the SPD matrix M (``geometry.solve.spd_factor``: CHOLMOD when installed, else SuperLU)."""
+    """Solver for the SPD matrix M (``geometry.solve.spd_factor``: CHOLMOD when installed, else
+    SuperLU), CHOLMOD's simplicial factorisation: 2.5x faster than the supernodal one CHOLMOD
+    picks for these normal equations (mesh-sparse, ~30k unknowns; measured in spd_factor's doc)."""
     from ..geometry.solve import spd_factor
 
-    return spd_factor(M)
+    return spd_factor(M, mode="simplicial")
 
 
 def hole_loops(F: np.ndarray, V: np.ndarray) -> list[np.ndarray]:
@@ -262,6 +264,7 @@ class DeformationTransfer:
         free[fixed] = False
         self.fixed_, self.free_ = fixed, np.where(free)[0]
         self.A_csr_ = self.A_.tocsr()
+        self.AtA_ = (self.A_.T @ self.A_).tocsr()   # every unweighted solve's normal matrix is a block of it
         self.cols_ = cols
         self.scale_ = float(np.mean(np.square(W).sum(axis=2)))     # mean squared row norm of A
         self.hold_ = np.concatenate([T0, fourth_vertices(T0, F)])   # held unknowns: the target's neutral
@@ -329,16 +332,20 @@ class DeformationTransfer:
         (``geometry.solve.spd_factor``) for the three coordinates; only the rows that touch an
         unknown are assembled. Returns the full (N + F, 3) solution."""
         fi, hi = np.where(free)[0], np.where(~free)[0]
-        rows = np.where(np.repeat(free[self.cols_].any(axis=1), 3))[0]
-        A = self.A_csr_[rows]
-        b = c[rows]
-        if face_weight is not None:
+        if face_weight is None:
+            # A_f^T A_f and A_f^T (c - A_h x_h) are the free rows of A^T A and A^T (c - A x_h'), x_h' the
+            # held values with zeros at the unknowns: a block of the matrix made once in ``fit``.
+            xh = x_hold.copy()
+            xh[fi] = 0.0
+            M = self.AtA_[fi][:, fi]
+            rhs = (self.A_csr_.T @ c - self.AtA_ @ xh)[fi]
+        else:
+            rows = np.where(np.repeat(free[self.cols_].any(axis=1), 3))[0]
             r = np.repeat(np.sqrt(face_weight), 3)[rows]
-            A, b = sp.diags(r) @ A, b * r[:, None]
-        A = A.tocsc()
-        Af, Ah = A[:, fi], A[:, hi]
-        b = b - Ah @ x_hold[hi]
-        M, rhs = Af.T @ Af, Af.T @ b
+            A = (sp.diags(r) @ self.A_csr_[rows]).tocsc()
+            Af, Ah = A[:, fi], A[:, hi]
+            b = c[rows] * r[:, None] - Ah @ x_hold[hi]
+            M, rhs = Af.T @ Af, Af.T @ b
         if C is not None and w > 0:
             Cc = C.tocsc()
             Cf = Cc[:, fi]

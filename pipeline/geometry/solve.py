@@ -30,14 +30,19 @@ def cholmod():
     return mod
 
 
-def spd_factor(A: sp.spmatrix, backend: str = "auto") -> Callable[[np.ndarray], np.ndarray]:
+def spd_factor(A: sp.spmatrix, backend: str = "auto", mode: str = "auto") -> Callable[[np.ndarray], np.ndarray]:
     """A solve function x = A^-1 b for a symmetric positive definite sparse ``A`` (b one or
-    several columns). ``backend``: "auto" (CHOLMOD if installed), "superlu"."""
+    several columns). ``backend``: "auto" (CHOLMOD if installed), "superlu". ``mode``: CHOLMOD's
+    factorisation, "auto" (its own flop-count rule), "simplicial" or "supernodal". Which is faster
+    depends on the matrix, measured at one BLAS thread (every stage runs one): deformation
+    transfer's normal equations (31k unknowns, 7 nonzeros a row) factor in 26 ms simplicial
+    against 65 ms supernodal (CHOLMOD's choice), solves 4x faster; the wrap's NICP system (45k
+    unknowns) the other way round, 1.27 s against 0.94 s."""
     A = sp.csc_matrix(A)
     mod = cholmod() if backend == "auto" else None
     if mod is not None:
         try:
-            f = mod.cholesky(A, ordering_method="amd")
+            f = mod.cholesky(A, ordering_method="amd", mode=mode)
             return lambda b: f(np.asarray(b, float))
         except mod.CholmodError as exc:   # not positive definite (round-off): the fallback
             log.debug("CHOLMOD failed (%s); SuperLU", exc)
