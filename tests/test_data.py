@@ -118,3 +118,25 @@ def test_scanner_visibility_hides_what_lies_behind_the_lids():
                     [30.0, 0.0, -3.0],     # beside it: seen
                     [0.0, 0.0, 3.0]])      # in front: seen
     assert seen_from_front(lid, pts).tolist() == [False, True, True]
+
+
+def test_trim_far_from_data_keeps_what_submesh_keeps():
+    """The generator's trim of invented Poisson surface gives the arrays trimesh's submesh gave
+    (vertices in order, re-indexed faces, vertex colours): the demo scans stay bit-identical."""
+    from scipy.spatial import cKDTree
+
+    from pipeline.data.synth import _trim_far_from_data
+
+    rng = np.random.default_rng(3)
+    m = trimesh.creation.icosphere(subdivisions=3, radius=50.0)
+    colours = rng.integers(0, 256, size=(len(m.vertices), 4), dtype=np.uint8)
+    mesh = trimesh.Trimesh(m.vertices, m.faces, vertex_colors=colours, process=False)
+    pts = mesh.vertices[mesh.vertices[:, 2] > -10.0] + rng.normal(scale=0.3, size=(1, 3))  # samples: upper part only
+    got = _trim_far_from_data(mesh.copy(), pts, max_dist=2.5)
+    d, _ = cKDTree(pts).query(mesh.vertices, k=1)
+    keep_f = (d < 2.5)[mesh.faces].all(axis=1)
+    want = mesh.copy().submesh([np.where(keep_f)[0]], append=True, repair=False)
+    assert 0 < len(got.faces) < len(mesh.faces)
+    np.testing.assert_array_equal(got.vertices, want.vertices)
+    np.testing.assert_array_equal(got.faces, want.faces)
+    np.testing.assert_array_equal(np.asarray(got.visual.vertex_colors), np.asarray(want.visual.vertex_colors))

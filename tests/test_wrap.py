@@ -473,3 +473,24 @@ def test_coherent_warp_moves_a_bumped_face_as_one_field(base):
     assert info["control_points"] > 50 and info["iterations"] >= 2
     assert e < 0.25 * e0 and t < 0.3 * t0, (e0, t0, e, t)
     assert t < 0.5 * tp, (tp, t)
+
+
+def test_nicp_block_ordered_factor_solves_the_same_system():
+    """NICP's level systems factorized in the vertex graph's nested-dissection order (shared
+    symbolic analysis) solve what geometry.solve.spd_factor solves, to round-off, at every level."""
+    import scipy.sparse as sp
+
+    from pipeline.geometry.solve import spd_factor
+    from pipeline.wrap.nicp import OptimalStepNICP
+
+    m = trimesh.creation.icosphere(subdivisions=3, radius=80.0)
+    nicp = OptimalStepNICP(stiffness=(10.0, 1.0), landmark_weight=(3.0, 0.0), max_distance_mm=(10.0, 3.0))
+    nicp.fit(m.vertices, m.faces, landmark_index=[0, 5, 9], landmark_scale=[0.5, 1.0, 1.0])
+    B = np.random.default_rng(0).normal(size=(4 * len(m.vertices), 3))
+    for level in range(2):
+        a, b = nicp.stiffness[level], nicp.landmark_weight[level]
+        A = sp.csc_matrix(a * a * nicp.K_ + nicp.DtD_ + b * b * nicp.DLtDL_)
+        want = spd_factor(A)(B)
+        got = nicp._factor(level)(B)
+        assert np.abs(got - want).max() <= 1e-9 * np.abs(want).max()
+        assert np.abs(A @ got - B).max() <= 1e-8 * np.abs(B).max()

@@ -222,14 +222,25 @@ def poisson_surface(pts, nrm, col, depth: int, density_quantile: float) -> trime
 
 
 def _trim_far_from_data(mesh: trimesh.Trimesh, pts: np.ndarray, max_dist: float) -> trimesh.Trimesh:
-    """Drop Poisson faces invented far from any sample (Poisson closes open boundaries)."""
+    """Drop Poisson faces invented far from any sample (Poisson closes open boundaries): the faces
+    whose three vertices all lie within ``max_dist`` of a sample are kept, with the vertices they
+    use (in their order) and those vertices' colours.
+
+    The same arrays as ``mesh.submesh([kept], append=True, repair=False)`` (tested), without what
+    it also builds and the generator drops (face normals, face colours from the vertex colours,
+    copied metadata): ~1 s CPU of a demo scan. The k-d tree query stops at ``max_dist``
+    (``distance_upper_bound``): only whether a sample is that near matters."""
     from scipy.spatial import cKDTree
 
-    d, _ = cKDTree(pts).query(mesh.vertices, k=1)
+    d, _ = cKDTree(pts).query(mesh.vertices, k=1, distance_upper_bound=max_dist)
     keep_v = d < max_dist
-    keep_f = keep_v[mesh.faces].all(axis=1)
-    m = mesh.submesh([np.where(keep_f)[0]], append=True, repair=False)
-    return m
+    F = np.asarray(mesh.faces)
+    kept = F[keep_v[F].all(axis=1)]
+    used = np.unique(kept.reshape(-1))
+    remap = np.arange(len(mesh.vertices))
+    remap[used] = np.arange(len(used))
+    return trimesh.Trimesh(np.asarray(mesh.vertices)[used], remap[kept],
+                           vertex_colors=np.asarray(mesh.visual.vertex_colors)[used], process=False)
 
 
 def add_junk(mesh: trimesh.Trimesh, rng: np.random.Generator) -> tuple[trimesh.Trimesh, dict]:

@@ -8,8 +8,9 @@ energy is (Amberg eq. 1-6; thesis section 4.4, the wrapping step):
 with D the (n x 4n) matrix of homogeneous template vertices, U the closest scan points, M the
 edge-vertex incidence matrix, G = diag(1, 1, 1, gamma), D_L the landmark rows and U_L the
 landmark positions. E is quadratic in X; its normal equations A X = B are sparse SPD
-(4n x 4n, three right-hand sides) and solved with ``pipeline.geometry.solve.spd_factor``
-(CHOLMOD when installed, else SuperLU in symmetric mode).
+(4n x 4n, three right-hand sides) and solved by CHOLMOD in a nested-dissection order of the
+template's vertex graph (``OptimalStepNICP._block_factor``; without CHOLMOD
+``pipeline.geometry.solve.spd_factor``'s SuperLU fallback).
 
 Speed (our addition, not in Amberg): a rejected correspondence (hole border, normal flip, too
 far) or a low-confidence landmark is not given weight 0, which would change A each iteration;
@@ -181,6 +182,7 @@ class OptimalStepNICP:
         self.DL_ = sp.diags(self.lm_scale_) @ DL if len(self.lm_) else DL
         self.DLtDL_ = (self.DL_.T @ self.DL_).tocsr()
         self._factors = {}
+        self._block_symbolic = None   # (permutation, inverse, CHOLMOD analysis) shared by the levels
         return self
 
     def _factor(self, level: int):
@@ -188,10 +190,45 @@ class OptimalStepNICP:
             t0 = time.perf_counter()
             a, b = self.stiffness[level], self.landmark_weight[level]
             A = (a * a * self.K_ + self.DtD_ + b * b * self.DLtDL_).tocsc()
-            self._factors[level] = spd_factor(A)
+            self._factors[level] = self._block_factor(A)
             log.info("wrap: factorized level %d (alpha %.3g, beta %.3g) in %.2f s", level, a, b,
                      time.perf_counter() - t0)
         return self._factors[level]
+
+    def _block_factor(self, A: sp.csc_matrix):
+        """Solve function of one level's A (same sparsity pattern at every level and for every
+        weighting). CHOLMOD factorizes it in a fill-reducing order of the template's vertex graph
+        (nested dissection, CHOLMOD's ``nesdis``, of the n-vertex edge graph), expanded to each
+        vertex's block of 4 unknowns, with the symbolic analysis done once for all levels.
+
+        Why not ``geometry.solve.spd_factor`` (AMD on the 4n x 4n matrix, a new analysis per
+        call): A is the vertex graph's pattern times a dense 4 x 4 block, so the vertex graph's
+        nested dissection is a good ordering of A (on the ICT head: L 6.6 M -> 4.6 M nonzeros),
+        found on a 16x smaller graph, and the 4 levels share it: their factorization took
+        4.8 s -> 2.4 s CPU (``scripts/bench_stage_speed.py``), solves ~1.2x faster. Same matrix, same
+        Cholesky solve; only the elimination order, so the solutions differ by round-off (~1e-13
+        relative). Without CHOLMOD (or if it rejects A) ``spd_factor``'s fallback is used."""
+        from ..geometry.solve import cholmod
+
+        mod = cholmod()
+        if mod is None:
+            return spd_factor(A)
+        try:
+            if getattr(self, "_block_symbolic", None) is None:
+                n = self.n_
+                G = (abs(self.K_[::4, ::4]) + sp.identity(n)).tocsc()   # the vertex graph, with the diagonal
+                p = mod.analyze(G, ordering_method="nesdis", mode="simplicial").P()
+                p4 = (4 * p[:, None] + np.arange(4)).ravel()
+                inv = np.empty_like(p4)
+                inv[p4] = np.arange(len(p4))
+                self._block_symbolic = (p4, inv, mod.analyze(A[p4][:, p4].tocsc(), ordering_method="natural",
+                                                               mode="supernodal"))
+            p4, inv, symbolic = self._block_symbolic
+            f = symbolic.cholesky(A[p4][:, p4].tocsc())
+        except mod.CholmodError as exc:   # not positive definite (round-off), no METIS: the fallback
+            log.debug("CHOLMOD block factorization failed (%s); spd_factor", exc)
+            return spd_factor(A)
+        return lambda b: f(np.asarray(b, float)[p4])[inv]
 
     def _factor_weighted(self, level: int, w: np.ndarray):
         """Factorize A = alpha^2 K + D^T W D + beta^2 D_L^T D_L for this scan's weights W."""

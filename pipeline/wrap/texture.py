@@ -26,8 +26,10 @@ def rasterize_uv(uv: np.ndarray, faces_uv: np.ndarray, size: int):
     px = np.c_[uv[:, 0] * size - 0.5, (1.0 - uv[:, 1]) * size - 0.5]
     tri_id = np.full((size, size), -1, np.int32)
     fixed = np.round(px * 16).astype(np.int32)  # 4 fractional bits: sub-texel accurate edges
-    for f, tri in enumerate(faces_uv):
-        cv2.fillConvexPoly(tri_id, fixed[tri], int(f), lineType=cv2.LINE_8, shift=4)
+    polys = np.ascontiguousarray(fixed[np.asarray(faces_uv)])   # (F, 3, 2), gathered once, not per face
+    fill = cv2.fillConvexPoly
+    for f in range(len(polys)):   # in face order: a later face owns the texels of a shared edge
+        fill(tri_id, polys[f], f, lineType=cv2.LINE_8, shift=4)
     ys, xs = np.nonzero(tri_id >= 0)
     f = tri_id[ys, xs]
     a, b, c = px[faces_uv[f, 0]], px[faces_uv[f, 1]], px[faces_uv[f, 2]]
