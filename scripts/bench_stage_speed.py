@@ -197,7 +197,7 @@ def main() -> int:
                 run(cmds[stage], base, ref, ref / "logs" / f"{stage}_{scan}.log")
                 check_ok(record_of(stage, ref / cmds[stage][cmds[stage].index("--out") + 1], scan))
         for stage in args.stages:
-            cpu = {"base": [], "new": []}
+            cpu, failed = {"base": [], "new": []}, None
             for r in range(args.repeats):
                 order = ("base", "new") if r % 2 == 0 else ("new", "base")
                 for side in order:
@@ -205,8 +205,19 @@ def main() -> int:
                     if out.exists():
                         shutil.rmtree(out)
                     code = base if side == "base" else ROOT
-                    cpu[side].append(run(with_out(cmds[stage], out), code, ref, work / "logs" / f"{side}_{stage}_{scan}_{r}.log"))
-                    check_ok(record_of(stage, out, scan))
+                    try:
+                        cpu[side].append(run(with_out(cmds[stage], out), code, ref,
+                                             work / "logs" / f"{side}_{stage}_{scan}_{r}.log"))
+                        check_ok(record_of(stage, out, scan))
+                    except SystemExit as exc:   # one stage failing on one side: recorded, the rest goes on
+                        failed = f"{side}: {exc}"
+                        break
+                if failed:
+                    break
+            if failed:
+                print(f"{time.strftime('%H:%M:%S')} {stage} {scan} FAILED: {failed}", flush=True)
+                rows.append({"stage": stage, "scan": scan, "failed": failed})
+                continue
             cmp = compare_outputs(work / "base" / stage / scan, work / "new" / stage / scan)
             checks[f"{stage}/{scan}"] = cmp
             rows.append({"stage": stage, "scan": scan, "base_cpu_s": cpu["base"], "new_cpu_s": cpu["new"],
@@ -216,7 +227,9 @@ def main() -> int:
                   f"{cmp['differ'] or ''}", flush=True)
     per_stage = {}
     for stage in args.stages:
-        rs = [r for r in rows if r["stage"] == stage]
+        rs = [r for r in rows if r["stage"] == stage and "failed" not in r]
+        if not rs:
+            continue
         b, n = sum(r["base_median_s"] for r in rs), sum(r["new_median_s"] for r in rs)
         per_stage[stage] = {"base_cpu_s": round(b, 2), "new_cpu_s": round(n, 2), "ratio": round(n / b, 3),
                             "per_scan_base_s": round(b / len(rs), 2), "per_scan_new_s": round(n / len(rs), 2)}
@@ -239,6 +252,9 @@ def main() -> int:
         notes = "; ".join(f"{f}: {w}" for c in diffs.values() for f, w in c["differ"].items())
         lines.append(f"| {stage} | {v['per_scan_base_s']:.2f} | {v['per_scan_new_s']:.2f} | {v['ratio']:.2f} | "
                      f"{nid}/{nf} files identical{'; ' + notes if notes else ''} |")
+    for r in rows:
+        if "failed" in r:
+            lines.append(f"| {r['stage']} ({r['scan']}) | failed | | | {r['failed'][:200]} |")
     ns = len(args.scans)
     lines.append(f"| **total** | {tb / ns:.2f} | {tn / ns:.2f} | {tn / tb:.2f} | |")
     if args.l_table and Path(args.l_table).exists():

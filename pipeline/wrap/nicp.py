@@ -203,7 +203,7 @@ class OptimalStepNICP:
 
         Why not ``geometry.solve.spd_factor`` (AMD on the 4n x 4n matrix, a new analysis per
         call): A is the vertex graph's pattern times a dense 4 x 4 block, so the vertex graph's
-        nested dissection is a good ordering of A (on the ICT head: L 6.6 M -> 4.6 M nonzeros),
+        nested dissection is a good ordering of A (on the ICT head: L 6.6 M -> 4.8 M nonzeros),
         found on a 16x smaller graph, and the 4 levels share it: their factorization took
         4.8 s -> 2.4 s CPU (``scripts/bench_stage_speed.py``), solves ~1.2x faster. Same matrix, same
         Cholesky solve; only the elimination order, so the solutions differ by round-off (~1e-13
