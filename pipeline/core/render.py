@@ -112,6 +112,23 @@ class MeshRenderer:
         self._nodes.append(node)
         return len(self._nodes) - 1
 
+    def set_mesh(self, mesh, use_color: bool = True, smooth: bool = True, key: int = 0) -> None:
+        """Replace mesh ``key`` (0: the constructor's) in the same context, keeping its key and
+        visibility: a stage that renders a coarse copy of a scan first and the detailed one after
+        uses one context (one EGL context, one shader compile, one teardown) for both."""
+        old = self._nodes[key]
+        self.scene.remove_node(old)
+        node = self.scene.add(_pyrender_mesh(mesh, use_color, smooth))
+        node.mesh.is_visible = old.mesh.is_visible
+        self._nodes[key] = node
+
+    def resize(self, width: int, height: int) -> None:
+        """Render at ``width`` x ``height`` from now on, in the same context (pyrender makes the
+        framebuffer of the new size at the next ``render``; the field of view is kept)."""
+        self.width, self.height = int(width), int(height)
+        self.camera.aspectRatio = self.width / self.height
+        self.renderer.viewport_width, self.renderer.viewport_height = self.width, self.height
+
     def show(self, *keys: int) -> None:
         """Render only the meshes with these keys (0 = the constructor's mesh)."""
         for k, node in enumerate(self._nodes):
@@ -130,7 +147,18 @@ class MeshRenderer:
                             self.width, self.height)
 
     def close(self):
-        self.renderer.delete()
+        """Free the context. pyrender's ``delete`` frees its GL objects, then runs a full
+        ``gc.collect()`` over every object of the process (0.1-0.15 s CPU in a landmark stage
+        holding a scan and the base model, per renderer closed); the objects alive before the
+        call are frozen for its duration (``gc.freeze``), so that collection only looks at what
+        the teardown released, and the next ordinary collection sees them all again."""
+        import gc
+
+        gc.freeze()
+        try:
+            self.renderer.delete()
+        finally:
+            gc.unfreeze()
 
     def __enter__(self):
         return self

@@ -6,18 +6,45 @@ shape predictor is the iBUG-300W 68-point ensemble-of-regression-trees model shi
 """
 from __future__ import annotations
 
+import logging
 from functools import lru_cache
 
 import numpy as np
+
+log = logging.getLogger("scan3dmm.landmarks")
 
 NO_FACE = -np.inf
 
 
 @lru_cache(maxsize=1)
 def face_detector():
+    """dlib's HOG frontal face detector (its five view filters).
+
+    ``dlib.get_frontal_face_detector()`` decodes the model from a compressed string compiled
+    into dlib: 0.6-0.9 s CPU in every process, 7-8 % of a landmark stage. The decoded detector
+    is stored once with dlib's own serializer (``save``; 155 KB, in ``calibration_cache()``
+    beside the grey calibrations, named by the dlib version) and read back from there (1 ms):
+    the same filters, so the same detections and scores. A missing, unreadable or foreign file
+    is rebuilt; a read-only cache only costs the decode."""
     import dlib
 
-    return dlib.get_frontal_face_detector()
+    from .calibration import calibration_cache
+
+    path = calibration_cache() / f"frontal_face_detector_dlib{dlib.__version__}.svm"
+    if path.exists():
+        try:
+            return dlib.fhog_object_detector(str(path))
+        except RuntimeError as exc:  # dlib: "Unable to open", "Error deserializing ..."
+            log.warning("detector cache %s unreadable (%s); rebuilding it", path, str(exc).splitlines()[0])
+    det = dlib.get_frontal_face_detector()
+    try:
+        from ..core.io import atomic_path
+
+        with atomic_path(path) as tmp:
+            det.save(str(tmp))
+    except OSError as err:  # a read-only home: decode in every process
+        log.warning("cannot store the detector cache %s (%s)", path, err)
+    return det
 
 
 @lru_cache(maxsize=1)

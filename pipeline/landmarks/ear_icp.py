@@ -155,8 +155,8 @@ class EarICP:
         K = len(Phi)
         R, t, w = R0.copy(), t0.copy(), np.zeros(K)
         best = None
+        X0 = M + np.tensordot(w, Phi, axes=1)   # the deformed patch: changes only with w
         for it in range(self.n_iter):
-            X0 = M + np.tensordot(w, Phi, axes=1)
             X = X0 @ R.T + t
             NX = Nm @ R.T
             d, j = tree.query(X)
@@ -173,10 +173,11 @@ class EarICP:
                 # Prior weighted per inlier (mean squared residual + reg/100 |w|^2): its pull
                 # does not depend on the scan's density.
                 w = np.linalg.solve(A.T @ A + self.reg * ok.sum() / 100.0 * np.eye(K), -A.T @ r0)
+                X0 = M + np.tensordot(w, Phi, axes=1)
             else:
                 dR, dt = point_to_plane_step(X[ok], q, n)
                 R, t = dR @ R, dR @ t + dt
-        X = (M + np.tensordot(w, Phi, axes=1)) @ R.T + t
+        X = X0 @ R.T + t
         d, j = tree.query(X)
         ok = (d < self.min_dist) & (np.einsum("ij,ij->i", Nm @ R.T, Nn[j]) > self.normal_dot)
         frac = float(ok.mean())

@@ -24,7 +24,7 @@ import logging
 
 import numpy as np
 
-from ..core.render import look_at
+from ..core.render import RenderResult, look_at
 
 log = logging.getLogger("scan3dmm.landmarks")
 
@@ -204,11 +204,13 @@ class EarLandmarker:
             idx = base.ear_landmarks[k]
             center = V[idx].mean(axis=0)
             pose_b = self.side_pose(center, side)
-            R.show(base_key)
-            rb = R.render(pose_b)
             R.show(0)
             rs = R.render(_pose_to_scan(pose_b, inv))
-            uv_b = rb.project(V[idx])
+            # The base ear's pixels: a projection needs the camera only; the base head's render
+            # (its pixels) only the 2D registration below, so an ear the 3D fit places is not
+            # rendered from the base at all.
+            cam_b = RenderResult(None, None, pose_b, rs.yfov, rs.width, rs.height)
+            uv_b = cam_b.project(V[idx])
             fit3d = icp.fit(Q, NQ, base, k, NB).fit_ if self.method == "icp" else None
             if fit3d is not None:
                 fitted = inv.apply(fit3d.points)
@@ -226,6 +228,9 @@ class EarLandmarker:
                 self.kinds_.append(f"3d_{fit3d.kind}")
                 record(name, rs, uv_b, placed, uv_s, c)
                 continue
+            R.show(base_key)
+            rb = R.render(pose_b)
+            R.show(0)
             tb, ts = shaded(rb), shaded(rs)
             c_uv = rb.project(center[None])[0]
             rad = self.roi_mm * rb.focal / self.distance

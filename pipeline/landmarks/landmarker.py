@@ -221,9 +221,10 @@ class ScanLandmarker:
         poses = cam.sphere_cameras(center, radius, self.n_views, renderer.yfov)
         scores = np.full(len(poses), NO_FACE)
         quarter = np.zeros(len(poses), int)
+        boxes = [None] * len(poses)
 
         def score(img):
-            return [detect_face(rotate_image(img, 90.0 * k)[0], threshold=self.threshold)[0] for k in range(4)]
+            return [detect_face(rotate_image(img, 90.0 * k)[0], threshold=self.threshold) for k in range(4)]
 
         results, pending = [], []
         with ThreadPoolExecutor(max_workers=1) as pool:
@@ -232,28 +233,33 @@ class ScanLandmarker:
                 results.append(res)
                 pending.append(pool.submit(score, res.color))
             for i, p in enumerate(pending):
-                s4 = p.result()
+                found = p.result()
+                s4 = [f[0] for f in found]
                 k = int(np.argmax(s4))
                 if s4[k] > scores[i]:
                     scores[i], quarter[i] = s4[k], k
+                boxes[i] = found[quarter[i]]
                 log.debug("view %d/%d score %.2f", i + 1, len(poses), scores[i])
+        self._boxes = boxes   # (score, box) at the kept quarter turn: the roll search's 0 step
         return poses, scores, quarter, results
 
-    def landmarks_in_image(self, res, degrees: float):
+    def landmarks_in_image(self, res, degrees: float, found=None):
         """Detect + predict in the render turned by ``degrees``; the 68 points are returned in
-        the unturned render's pixels. ``(score, uv | None)``."""
+        the unturned render's pixels. ``(score, uv | None)``. ``found``: the ``detect_face``
+        answer for that turned render when already known (the roll search ran it)."""
         img, back = rotate_image(res.color, degrees)
-        score, rect = detect_face(img, threshold=self.threshold)
+        score, rect = detect_face(img, threshold=self.threshold) if found is None else found
         if rect is None:
             return score, None
         uv = predict_landmarks(img, rect)
         return score, apply_affine(back, uv - 0.5) + 0.5  # cv2 maps integer pixel centres
 
-    def validate(self, res, degrees: float, target):
+    def validate(self, res, degrees: float, target, found=None):
         """Geometric check of a detection: its inner 51 lifted to 3D and aligned to the base
         landmarks. Returns ``(rms mm, similarity, points)``; a false face on a bald back of the
-        head or a sphere gives a large residual or an implausible scale."""
-        score, uv = self.landmarks_in_image(res, degrees)
+        head or a sphere gives a large residual or an implausible scale. ``found``: the
+        detection in the turned render when known (``landmarks_in_image``)."""
+        score, uv = self.landmarks_in_image(res, degrees, found)
         if uv is None:
             return np.inf, None, None
         P, st = self.lift(res, uv)
@@ -264,15 +270,21 @@ class ScanLandmarker:
             return np.inf, sim, None
         return sim.rms, sim, P
 
-    def search_roll(self, res, quarter: int):
+    def search_roll(self, res, quarter: int, found0=None):
         """Roll (degrees, the image turn) with the best detector score, in ``roll_step``
-        steps within +-2 steps of the quarter turn found in the view search."""
-        best = (NO_FACE, 90.0 * quarter)
+        steps within +-2 steps of the quarter turn found in the view search. ``found0``: the
+        view search's ``detect_face`` answer at the quarter turn itself (step 0: the same turned
+        image, so the same answer; not run again). Returns ``(score, degrees, (score, box))``,
+        the last the detection at the chosen roll, for ``validate``."""
+        best = (NO_FACE, 90.0 * quarter, (NO_FACE, None))
         for k in range(-2, 3):
             deg = 90.0 * quarter + k * self.roll_step
-            s, _ = detect_face(rotate_image(res.color, deg)[0], threshold=self.threshold)
-            if s > best[0]:
-                best = (s, deg)
+            if k == 0 and found0 is not None:
+                found = found0
+            else:
+                found = detect_face(rotate_image(res.color, deg)[0], threshold=self.threshold)
+            if found[0] > best[0]:
+                best = (found[0], deg, found)
         return best
 
     def detect_in_view(self, renderer, pose, upsample: int = 0, scaled: bool = False):
@@ -317,35 +329,40 @@ class ScanLandmarker:
 
         target = base.vertices[base.landmarks68].astype(float)
         t = time.perf_counter()
+        # One context for the whole fit: the sphere views on the coarse copy at ``view_size``, then
+        # (``set_mesh``, ``resize``) the detailed copy at ``detect_size`` for every later view: the
+        # same pictures as a renderer per step, without a second EGL context, shader compile and
+        # teardown.
         with MeshRenderer(fast, self.view_size, self.view_size, msaa=0) as R:
             poses, scores, quarter, results = self.score_views(R, center, radius)
-        images = [r.color for r in results] if self.keep_images else []
-        T["views"] = time.perf_counter() - t
-        t = time.perf_counter()
-        # Validate the best-scoring views geometrically; keep the best roll of the winner.
-        order = [i for i in np.argsort(-scores) if np.isfinite(scores[i])][: self.n_candidates]
-        cands, lifted = [], {}
-        for i in order:
-            sc, deg = self.search_roll(results[i], quarter[i])
-            rms, sim, P_view = self.validate(results[i], deg, target)
-            cands.append((rms, i, deg, sc))
-            lifted[i] = P_view
-            log.info("view %d: score %.2f, roll %.0f deg, inner-51 rms %.1f mm", i, scores[i], deg, rms)
-        good = [c for c in cands if c[0] <= self.max_rms]
-        if not good:
-            best_s = scores.max()
-            why = "" if not cands else f"; the {len(cands)} detections are no face (inner-51 rms >= {min(c[0] for c in cands):.1f} mm)"
-            raise StageError(f"no face in {self.n_views} views, best score {best_s:.2f}{why}")
-        # The false faces are out; among true ones the detector's score ranks the views.
-        rms, best, roll_deg, roll_score = max(good, key=lambda c: c[3])
-        T["roll"] = time.perf_counter() - t
-        log.info("views: camera %d, roll %.0f deg, score %.2f (%d/%d views with a detection)", best, roll_deg,
-                 roll_score, int(np.isfinite(scores).sum()), len(scores))
-        # Turning the image by +deg (counter-clockwise) = rolling the camera by -deg.
-        pose0 = cam.roll(poses[best], -roll_deg)
+            images = [r.color for r in results] if self.keep_images else []
+            T["views"] = time.perf_counter() - t
+            t = time.perf_counter()
+            # Validate the best-scoring views geometrically; keep the best roll of the winner.
+            order = [i for i in np.argsort(-scores) if np.isfinite(scores[i])][: self.n_candidates]
+            cands, lifted = [], {}
+            for i in order:
+                sc, deg, found = self.search_roll(results[i], quarter[i], self._boxes[i])
+                rms, sim, P_view = self.validate(results[i], deg, target, found if found[1] is not None else None)
+                cands.append((rms, i, deg, sc))
+                lifted[i] = P_view
+                log.info("view %d: score %.2f, roll %.0f deg, inner-51 rms %.1f mm", i, scores[i], deg, rms)
+            good = [c for c in cands if c[0] <= self.max_rms]
+            if not good:
+                best_s = scores.max()
+                why = "" if not cands else f"; the {len(cands)} detections are no face (inner-51 rms >= {min(c[0] for c in cands):.1f} mm)"
+                raise StageError(f"no face in {self.n_views} views, best score {best_s:.2f}{why}")
+            # The false faces are out; among true ones the detector's score ranks the views.
+            rms, best, roll_deg, roll_score = max(good, key=lambda c: c[3])
+            T["roll"] = time.perf_counter() - t
+            log.info("views: camera %d, roll %.0f deg, score %.2f (%d/%d views with a detection)", best, roll_deg,
+                     roll_score, int(np.isfinite(scores).sum()), len(scores))
+            # Turning the image by +deg (counter-clockwise) = rolling the camera by -deg.
+            pose0 = cam.roll(poses[best], -roll_deg)
 
-        t = time.perf_counter()
-        with MeshRenderer(detail, self.detect_size, self.detect_size, msaa=0) as R:
+            t = time.perf_counter()
+            R.set_mesh(detail)
+            R.resize(self.detect_size, self.detect_size)
             res = R.render(pose0)
             score, rect = detect_face(res.color, threshold=self.threshold)
             uv = None
