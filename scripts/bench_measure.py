@@ -48,8 +48,8 @@ from pipeline.core.threads import one_blas_thread  # noqa: E402
 from pipeline.data.sources import DEV_SEED, REPORT_SEED  # noqa: E402
 from pipeline.face.base_model import load_base  # noqa: E402
 from pipeline.measure.build import bind_measurements  # noqa: E402
-from pipeline.measure.compare import (OFF_KEY, REGIMES, baseline_spaces, comparison_figure, editors_for,  # noqa: E402
-                                      random_edits, ranking, summarise)
+from pipeline.measure.compare import (CONTROL, OFF_KEY, REGIMES, baseline_spaces, choose_variant, comparison_figure,  # noqa: E402
+                                      editors_for, frozen_ranking, random_edits, ranking, summarise)
 from pipeline.measure.definitions import load_measurements  # noqa: E402
 from pipeline.measure.edit import FaceEditor  # noqa: E402
 from pipeline.measure.subspace import PartSubspace  # noqa: E402
@@ -88,8 +88,23 @@ def dev_variants(base, parts, ms, n, n_val) -> dict:
     return out
 
 
-def dev_hold_weights(base, parts, ms, n, n_val, n_edits: int, settings: dict) -> dict:
-    """The hold weight lambda per method, chosen on the DEV_SEED groups (both samplers) over
+def dev_groups(base, parts, ms, n, n_val, settings: dict) -> dict:
+    """The DEV_SEED groups (both samplers), bound with the chosen selection settings, with every
+    method's editor: {group: (held-out heads, held set, editors)}."""
+    out = {}
+    for g, sampler in GROUPS.items():
+        heads, is_val, model = group_data(sampler, n, n_val, DEV_SEED, base, parts)
+        space = PartSubspace(model)
+        res = bind_measurements(space, ms, base, heads[~is_val], heads[is_val], settings["min_r2"], settings["tol"],
+                                settings["pool"])
+        bl = baseline_spaces(heads[~is_val], base.vertices, base.faces, space.n_coefficients)
+        out[g] = (heads[is_val], res.selection["selected"], editors_for(space, res, ms, base, heads[~is_val], bl,
+                                                                         control=True))
+    return out
+
+
+def dev_hold_weights(dev: dict, parts, ms, base, n_edits: int) -> dict:
+    """The hold weight lambda per method, chosen on the DEV_SEED groups (``dev_groups``) over
     ``n_edits`` random edits per group (all regimes), for every lambda in ``HOLD_WEIGHTS``: the
     lowest mean of request error + whole-vector error (std). The whole-vector error alone would
     push lambda up to the request's weight (it is the unweighted sum the solver minimises when
@@ -97,18 +112,11 @@ def dev_hold_weights(base, parts, ms, n, n_val, n_edits: int, settings: dict) ->
     held measurements free); their sum keeps both."""
     t = time.process_time()
     err, parts_ = {}, {}
-    for g, sampler in GROUPS.items():
-        heads, is_val, model = group_data(sampler, n, n_val, DEV_SEED, base, parts)
-        space = PartSubspace(model)
-        res = bind_measurements(space, ms, base, heads[~is_val], heads[is_val], settings["min_r2"], settings["tol"],
-                                settings["pool"])
-        bl = baseline_spaces(heads[~is_val], base.vertices, base.faces, space.n_coefficients)
-        hold = res.selection["selected"]
-        eds = editors_for(space, res, ms, base, heads[~is_val], bl)
+    for g, (val, hold, eds) in dev.items():
         for lam in HOLD_WEIGHTS:
             for e in eds.values():
                 e.hold_weight = lam
-            rows = random_edits(eds, ms, heads[is_val], hold, parts, base.face_mask, n_edits=n_edits, seed=DEV_SEED,
+            rows = random_edits(eds, ms, val, hold, parts, base.face_mask, n_edits=n_edits, seed=DEV_SEED,
                                 progress_every=0)
             for k, v in rows.items():
                 err.setdefault(k, {}).setdefault(str(lam), []).extend(r["error_std"] + r["joint_error_std"] for r in v)
@@ -119,6 +127,25 @@ def dev_hold_weights(base, parts, ms, n, n_val, n_edits: int, settings: dict) ->
     chosen = {k: float(min(v, key=v.get)) for k, v in table.items()}
     return {"edits_per_group": n_edits, "mean_score": table, "mean_request_and_whole_vector": split, "chosen": chosen,
             "cpu_seconds": time.process_time() - t}
+
+
+def dev_variant_choice(dev: dict, parts, ms, base, n_edits: int, hold_weight: dict) -> dict:
+    """Which of our four variants is "ours" per regime (``compare.choose_variant``), on new
+    random edits of the DEV_SEED groups (edit seed ``DEV_SEED + 1``: not the edits the hold
+    weights were chosen on), every method at its chosen hold weight; frozen for the report."""
+    t = time.process_time()
+    summ = {}
+    for g, (val, hold, eds) in dev.items():
+        for k, e in eds.items():
+            e.hold_weight = hold_weight[k]
+        rows = random_edits(eds, ms, val, hold, parts, base.face_mask, n_edits=n_edits, seed=DEV_SEED + 1,
+                            progress_every=0)
+        summ[g] = {k: summarise(v) for k, v in rows.items()}
+    choice = choose_variant(summ)
+    log.info("ours per regime chosen on DEV_SEED: %s", {q: c["chosen"] for q, c in choice.items()})
+    return {"edits_per_group": n_edits, "choice": choice, "chosen": {q: c["chosen"] for q, c in choice.items()},
+            "ranking": {g: frozen_ranking(s, {q: c["chosen"] for q, c in choice.items()}) for g, s in summ.items()},
+            "summary": summ, "cpu_seconds": time.process_time() - t}
 
 
 def paired(rows: dict, ref: str = "ours local") -> dict:
@@ -141,7 +168,7 @@ def paired(rows: dict, ref: str = "ours local") -> dict:
 
 
 def run_group(gname, sampler, seed, base, parts, ms, n, n_val, n_edits, settings: dict, hold_weight: dict,
-              rows_path=None) -> dict:
+              ours_per_regime: dict, rows_path=None) -> dict:
     t = time.perf_counter()
     heads, is_val, model = group_data(sampler, n, n_val, seed, base, parts)
     space = PartSubspace(model)
@@ -149,7 +176,7 @@ def run_group(gname, sampler, seed, base, parts, ms, n, n_val, n_edits, settings
                             settings["pool"])
     bind_s = time.perf_counter() - t
     bl = baseline_spaces(heads[~is_val], base.vertices, base.faces, space.n_coefficients)
-    eds = editors_for(space, res, ms, base, heads[~is_val], bl, hold_weight=hold_weight)
+    eds = editors_for(space, res, ms, base, heads[~is_val], bl, hold_weight=hold_weight, control=True)
     hold = res.selection["selected"]
     log.info("%s: %d selected, binding + baselines in %.0f s; %d random edits x %d methods", gname, len(hold),
              time.perf_counter() - t, n_edits, len(eds))
@@ -173,6 +200,7 @@ def run_group(gname, sampler, seed, base, parts, ms, n, n_val, n_edits, settings
     return {"n_train": int((~is_val).sum()), "n_val": int(n_val), "seed": seed, "coefficients": space.n_coefficients,
             "eigenvectors_per_part": dict(zip(parts.names, model.n_eigenvectors)), "selected": hold,
             "per_part_selected": res.binding.part_selected_, "selection_value": res.value, "summary": summary,
+            "ranking_frozen": frozen_ranking(summary, ours_per_regime), "ours_per_regime": ours_per_regime,
             "ranking": ranking(summary), "ranking_uncorrelated": ranking(summary, ours=UNCORRELATED), "paired": paired(rows), "timing": timing, "bind_seconds": bind_s,
             "settings": settings, "plot": png, "wall_seconds": time.perf_counter() - t}
 
@@ -201,44 +229,100 @@ def markdown(res: dict) -> str:
          "prescribes the whole measurement vector: the changed values and the kept ones). Off-part = median "
          "outside/inside movement over the edits of eye/nose/mouth/ear measurements (outside = face vertices outside "
          "every edited part's region and rings, inside = the requested measurements' part cores).", ""]
-    ok = all(r["ranking"][q]["met"] for r in res["groups"].values() for q in r["ranking"])
-    single_tie = all(v["verdict"] == "tie" for r in res["groups"].values()
-                     for v in r["ranking"]["single"]["mean_error_std"].values())
+    vc = res["ours_choice"]
+    first = next(iter(res["groups"].values()))
+    bls = list(first["ranking_frozen"]["single"]["mean_error_std"])
     L += ["## The target: ours has the lowest achieved error at equal or lower off-part movement", "",
-          "Per group, regime and error measure, against each baseline B: the lowest mean error among our four "
-          "variants whose off-part movement is equal to or lower than B's (within 0.5 %), against B's; lower / tie "
-          "(within 1e-3 std, the solver's stop) / higher.", ""]
-    for g, r in res["groups"].items():
-        L += [f"**{g}**", "", "| regime | error | " + " | ".join(r["ranking"]["single"]["mean_error_std"]) + " | met |",
-              "|---|---|" + "---|" * (len(r["ranking"]["single"]["mean_error_std"]) + 1)]
-        for q, R in r["ranking"].items():
+          f"**Which variant is ours** (chosen on DEV_SEED {DEV_SEED} only, then frozen): {vc['edits_per_group']} new "
+          f"random edits per DEV_SEED group (edit seed {DEV_SEED + 1}, not the hold-weight edits), every method at its "
+          "chosen hold weight; per regime, the variant of ours that is lower or tied with the baselines in the most "
+          "comparisons over both dev groups, the three baselines and both error measures (a variant that moves "
+          "off-part more than a baseline counts as not met against it), ties broken by the lower sum of mean errors.",
+          "", "| regime | " + " | ".join(f"{v}: met / score" for v in next(iter(vc["choice"].values()))["wins"])
+          + " | chosen |", "|---|" + "---|" * (len(next(iter(vc["choice"].values()))["wins"]) + 1)]
+    for q, c in vc["choice"].items():
+        L.append(f"| {q} | " + " | ".join(f"{c['wins'][v]} of {c['comparisons']} / {c['score'][v]:.3f}"
+                                          for v in c["wins"]) + f" | **{c['chosen']}** |")
+    dev_hi = sum(x["verdict"] not in ("lower", "tie") for R0 in vc["ranking"].values() for R in R0.values()
+                 for key in ("mean_error_std", "mean_joint_error_std") for x in R[key].values())
+    dev_n = sum(len(R[key]) for R0 in vc["ranking"].values() for R in R0.values()
+                for key in ("mean_error_std", "mean_joint_error_std"))
+    L += ["", f"On the dev edits themselves the frozen choice is not met in {dev_hi} of {dev_n} comparisons.", "",
+          f"**REPORT_SEED {REPORT_SEED}, ours as frozen above**, against each baseline B: ours' mean error against "
+          "B's when ours moves off-part no more than B (within 0.5 %); lower / tie (within 1e-3 std, the solver's "
+          "stop) / higher / 'moves more' (ours moves off-part more than B: not met).", ""]
+
+    def rank_rows(rank):
+        out = []
+        for q, R in rank.items():
             for key, name in (("mean_error_std", "request"), ("mean_joint_error_std", "whole vector")):
-                cells = [f"{v['verdict']}: {v['ours'][0]} {_f(v['ours'][1])} (off {100 * v['off'][0]:.0f} %) vs "
-                         f"{_f(v['baseline'])} (off {100 * v['off'][1]:.0f} %)" for v in R[key].values()]
-                L.append(f"| {q} | {name} | " + " | ".join(cells) + f" | {'yes' if R['met'] else 'no'} |"
-                         if key == "mean_error_std" else f"| | {name} | " + " | ".join(cells) + " | |")
-        L.append("")
-    strict = all(r["ranking"][q]["strict"] for r in res["groups"].values() for q in r["ranking"])
-    higher = [f"{g} / {q} / {'request' if key == 'mean_error_std' else 'whole vector'} vs {b}"
-              for g, r in res["groups"].items() for q, R in r["ranking"].items() for key in ("mean_error_std",
-                                                                                       "mean_joint_error_std")
-              for b, v in R[key].items() if v["verdict"] != "lower" and v["verdict"] != "tie"]
-    verdict = ("**Met**" + (" (strictly: lower everywhere)" if strict else " (lower or tied everywhere)") +
-               ": in every group and regime one of our variants with equal or lower off-part movement has a mean error "
-               "of the request and of the whole vector no higher than each baseline's." if ok else
-               f"**Not met**: ours is higher in {len(higher)} of the comparisons above: " + "; ".join(higher) + ".")
+                cells = []
+                for v in R[key].values():
+                    cells.append(f"{v['verdict']}: {v['ours'][0]} {_f(v['ours'][1])} (off {100 * v['off'][0]:.0f} %) vs "
+                                 f"{_f(v['baseline'])} (off {100 * v['off'][1]:.0f} %)")
+                out.append((f"| {q} | {name} | " if key == "mean_error_std" else f"| | {name} | ") + " | ".join(cells)
+                           + (f" | {'**met**' if R['met'] else '**not met**'} |" if key == "mean_error_std" else " | |"))
+        return out
+
+    def misses(rank_by_group):
+        return [(g, q, key, b, v) for g, R0 in rank_by_group.items() for q, R in R0.items()
+                for key in ("mean_error_std", "mean_joint_error_std") for b, v in R[key].items()
+                if v["verdict"] not in ("lower", "tie")]
+
+    for g, r in res["groups"].items():
+        L += [f"**{g}**", "", "| regime | error | " + " | ".join(bls) + " | met |", "|---|---|" + "---|" * (len(bls) + 1)]
+        L += rank_rows(r["ranking_frozen"]) + [""]
+    fz = {g: r["ranking_frozen"] for g, r in res["groups"].items()}
+    miss = misses(fz)
+    n_cmp = sum(len(R[key]) for R0 in fz.values() for R in R0.values() for key in ("mean_error_std", "mean_joint_error_std"))
+    n_low = sum(v["verdict"] == "lower" for R0 in fz.values() for R in R0.values()
+                for key in ("mean_error_std", "mean_joint_error_std") for v in R[key].values())
+    L += [(f"**Met** in all {n_cmp} comparisons." if not miss else
+           f"**Not met in {len(miss)} of {n_cmp} comparisons** (lower in {n_low}, tied in {n_cmp - n_low - len(miss)}). "
+           "Each miss with the two methods' share of edits ending at the bound |w| = 3, off-part movement, "
+           "coefficients free per edit (mean) and the control's error (our space, binding and solver with every part's "
+           "coefficients free: not local, so not a variant of ours; it separates a loss of the restriction to the "
+           "edited parts from a loss of the model):"), ""]
+    for g, q, key, b, v in miss:
+        S = res["groups"][g]["summary"]
+        o = v["ours"][0]
+        xo, xb = S[o]["by_regime"][q], S[b]["by_regime"][q]
+        xc = S[CONTROL]["by_regime"][q] if CONTROL in S else None
+        ctrl = ("" if xc is None else
+                f"; the control (ours with every part free, off-part {100 * xc[OFF_KEY]:.0f} %) reaches {_f(xc[key])}: " +
+                ("the loss is the restriction to the edited parts (a property of the comparison)"
+                 if xc[key] <= xb[key] + 1e-3 else
+                 "higher than B even unrestricted, so the restriction does not explain it (a loss of the space, the "
+                 "binding or the solver's weights: the control " + ("also loses to ours restricted, more free "
+                                                                   "coefficients moving more held measurements under "
+                                                                   "the same hold weight and ridge)"
+                                                                   if xc[key] > xo[key] + 1e-3 else "is no better)")))
+        why = (f"ours moves off-part more than B ({100 * xo[OFF_KEY]:.0f} vs {100 * xb[OFF_KEY]:.0f} %)"
+               if v["verdict"] == "moves more" else
+               f"{b} moves the face outside the edited part by {100 * xb[OFF_KEY]:.0f} % of the inside movement "
+               f"(ours {100 * xo[OFF_KEY]:.0f} %) with {xb['mean_free_coefficients']:.0f} whole-face coefficients "
+               f"(ours {xo['mean_free_coefficients']:.1f} of the edited parts)" + ctrl)
+        L.append(f"- {g} / {q} / {'request' if key == 'mean_error_std' else 'whole vector'} vs {b}: {o} "
+                 f"{_f(xo[key])} vs {_f(xb[key])}; at the bound {100 * xo['share_at_bound']:.0f} vs "
+                 f"{100 * xb['share_at_bound']:.0f} %; {why}.")
+    single_tie = all(v["verdict"] == "tie" for r in res["groups"].values()
+                     for v in r["ranking_frozen"]["single"]["mean_error_std"].values())
+    if single_tie:
+        L += ["", "In the 'single' regime (Fig. 4.17's edits) every method meets the request to the solver's stop, so "
+                  "the request error there is a tie by construction, not a ranking."]
+    # the oracle: best of four on the report seed (a choice made on the report data; not a result)
+    orc = {g: r["ranking"] for g, r in res["groups"].items()}
     unc = {g: r.get("ranking_uncorrelated") or ranking(r["summary"], ours=UNCORRELATED) for g, r in res["groups"].items()}
-    vs_u = [(g, q, key, b, v["verdict"]) for g, R0 in unc.items() for q, R in R0.items()
-            for key in ("mean_error_std", "mean_joint_error_std") for b, v in R[key].items()]
-    hi_u = [f"{g} / {q} / {'request' if key == 'mean_error_std' else 'whole vector'} vs {b}"
-            for g, q, key, b, v in vs_u if v == "higher"]
-    verdict += (f" The correlated variants' solver adds restoration steps (eq. R, up to 2 more Gauss-Newton steps, "
-                f"pipeline/measure/edit.py) that the uncorrelated editors and the baselines do not get; with our "
-                f"uncorrelated variants only (ours local / global: exactly the baselines' solver and steps) ours is lower "
-                f"in {sum(v == 'lower' for *_, v in vs_u)}, tied in {sum(v == 'tie' for *_, v in vs_u)} and higher in "
-                f"{len(hi_u)} of {len(vs_u)} comparisons" + (": " + "; ".join(hi_u) if hi_u else "") + ".")
-    L += [verdict + (" In the 'single' regime (Fig. 4.17's edits) every method meets the request to the solver's "
-                     "stop, so the request error there is a tie by construction, not a ranking." if single_tie else ""), ""]
+    L += ["", "### Oracle, not a result: the best of our four variants per comparison, picked on REPORT_SEED", "",
+          "The same test with, per comparison, the lowest mean error among our four variants whose off-part movement "
+          "is no more than B's, chosen on the report data itself (an upper bound on what a variant choice can do): "
+          f"not met in {len(misses(orc))} of {n_cmp}; with our uncorrelated variants only (ours local / global: "
+          "exactly the baselines' solver and steps; the correlated variants' solver adds up to 2 restoration steps, "
+          f"eq. R, pipeline/measure/edit.py) not met in {len(misses(unc))} of {n_cmp}.", ""]
+    for g, r in res["groups"].items():
+        L += [f"*{g} (oracle)*", "", "| regime | error | " + " | ".join(bls) + " | met |",
+              "|---|---|" + "---|" * (len(bls) + 1)]
+        L += rank_rows(r["ranking"]) + [""]
     hw = res["hold_weights"]
     L += [f"## Hold weight per method (DEV_SEED {DEV_SEED}, both groups, {hw['edits_per_group']} edits per group, "
           f"{hw['cpu_seconds']:.0f} s CPU)", "",
@@ -311,6 +395,9 @@ def main() -> int:
     ap.add_argument("--edits", type=int, default=None, help="random edits per group (default 1000; quick 100)")
     ap.add_argument("--dev-edits", type=int, default=None,
                     help="random edits per DEV_SEED group and hold weight (default 80; quick 20)")
+    ap.add_argument("--choice-edits", type=int, default=None,
+                    help="random edits per DEV_SEED group choosing which of our variants is 'ours' per regime "
+                         "(default 240; quick 40)")
     ap.add_argument("--rows", default=None, help="also write every edit's row to ROWS.<group>.json")
     ap.add_argument("--markdown-only", action="store_true", help="rewrite measure.md from measure.json")
     ap.add_argument("--out", default=str(OUT), help="output folder (default reports/bench)")
@@ -324,6 +411,7 @@ def main() -> int:
     n, n_val = (36, 8) if args.quick else (60, 12)
     n_edits = args.edits or (100 if args.quick else 1000)
     dev_edits = args.dev_edits or (20 if args.quick else 80)
+    choice_edits = args.choice_edits or (40 if args.quick else 240)
     t0, c0 = time.perf_counter(), os.times()
     loads = [os.getloadavg()[0]]
     with one_blas_thread():
@@ -333,14 +421,17 @@ def main() -> int:
         dev = dev_variants(base, parts, ms, n, n_val)
         best = min(dev, key=lambda k: dev[k]["selected"])
         log.info("selection settings chosen on DEV_SEED: %s", best)
-        hw = dev_hold_weights(base, parts, ms, n, n_val, dev_edits, dev[best]["settings"])
+        dg = dev_groups(base, parts, ms, n, n_val, dev[best]["settings"])
+        hw = dev_hold_weights(dg, parts, ms, base, dev_edits)
         log.info("hold weights chosen on DEV_SEED: %s", hw["chosen"])
+        vc = dev_variant_choice(dg, parts, ms, base, choice_edits, hw["chosen"])
+        del dg
         loads.append(os.getloadavg()[0])
         res = {"quick": args.quick, "n": n, "n_val": n_val, "edits": n_edits, "folds": 5, "regimes": REGIMES,
-               "dev_variants": dev, "chosen_variant": best, "hold_weights": hw, "groups": {}}
+               "dev_variants": dev, "chosen_variant": best, "hold_weights": hw, "ours_choice": vc, "groups": {}}
         for g, sampler in GROUPS.items():
             res["groups"][g] = run_group(g, sampler, REPORT_SEED, base, parts, ms, n, n_val, n_edits, dev[best]["settings"],
-                                         hw["chosen"], args.rows)
+                                         hw["chosen"], vc["chosen"], args.rows)
             loads.append(os.getloadavg()[0])
     c1 = os.times()
     res["loadavg_1min"] = loads

@@ -14,7 +14,7 @@ from pipeline.measure.build import bind_measurements, load_binding
 from pipeline.measure.definitions import MeasurementSet, load_measurements, to_base_frame
 from pipeline.measure.edit import FaceEditor, edit_metrics, parse_edit
 from pipeline.core.io import write_json
-from pipeline.measure.compare import REGIMES, ranking
+from pipeline.measure.compare import CONTROL, REGIMES, choose_variant, frozen_ranking, ranking
 from pipeline.measure.subspace import GlobalPCASubspace, PartSubspace
 from pipeline.geometry.rigid import apply, random_rigid
 from pipeline.model.build import BuildParams, build_model
@@ -202,6 +202,10 @@ def test_global_mode_follows_the_selection_and_equals_local_for_one_part(bound, 
     other = space.columns(sorted(holders[n] - set(ms.measurements[ms.index(n)].parts)))
     assert np.abs(rl.weights[other]).max() == 0.0 and np.abs(rg.weights[other]).max() > 1e-3
     assert abs(rg.after[ms.index(n)] - t[n]) < 0.01                # still exact
+    # the benchmark's control (every part's coefficients free) may move every column and is still exact
+    ctl = FaceEditor(space, ms, res.binding, hold=hold, mode="all")
+    assert np.array_equal(np.sort(ctl.plan({ms.index(n): 1.5})["cols"]), space.columns())
+    assert abs(ctl.edit(w0, t, V0).after[ms.index(n)] - t[n]) < 0.01
 
 
 def test_correlation_propagation_moves_a_correlated_measurement_by_cor_delta(bound, ms):
@@ -459,3 +463,33 @@ def test_edit_plan_regimes_and_the_target_ranking(ms):
     assert not rk["met"]
     rk = ranking({"ours local": s(0.10005, 0.0), "global PCA": s(0.1, 0.8)})["single"]
     assert rk["mean_error_std"]["global PCA"]["verdict"] == "tie" and rk["met"] and not rk["strict"]
+
+
+def test_ours_is_chosen_on_dev_and_frozen():
+    """Honest ranking: which variant is "ours" per regime is chosen on dev summaries
+    (most comparisons lower or tied, at no more off-part movement than the baseline) and then
+    frozen: on the report summaries that one variant answers every comparison, a variant that
+    moves more than a baseline is "moves more" (not met), and the control is neither ours nor a
+    baseline."""
+    def s(err, off):
+        x = {"mean_error_std": err, "mean_joint_error_std": err, "median_outside_over_inside_small_parts": off}
+        return {"by_regime": {"single": x}}
+
+    dev = {"a": {"ours local": s(0.2, 0.0), "ours global": s(0.1, 0.3), "global PCA": s(0.15, 0.8),
+                 "SPLOCS": s(0.25, 0.2), CONTROL: s(0.01, 0.9)},
+           "b": {"ours local": s(0.2, 0.0), "ours global": s(0.1, 0.3), "global PCA": s(0.15, 0.8),
+                 "SPLOCS": s(0.25, 0.2), CONTROL: s(0.01, 0.9)}}
+    c = choose_variant(dev)["single"]
+    # ours global: lower than global PCA (2 measures x 2 groups) but moves more than SPLOCS; ours local:
+    # lower than SPLOCS, higher than global PCA: 4 each, the tie broken by the lower error sum
+    assert c["comparisons"] == 8 and c["wins"] == {"ours local": 4, "ours global": 4}
+    assert c["chosen"] == "ours global"
+    rep = {"ours local": s(0.05, 0.0), "ours global": s(0.12, 0.3), "global PCA": s(0.15, 0.8),
+           "SPLOCS": s(0.2, 0.2), CONTROL: s(0.01, 0.9)}
+    fr = frozen_ranking(rep, {"single": c["chosen"]})["single"]
+    v = fr["mean_error_std"]
+    assert set(v) == {"global PCA", "SPLOCS"}                                     # the control is no baseline
+    assert v["global PCA"]["verdict"] == "lower" and v["global PCA"]["ours"] == ["ours global", 0.12]
+    assert v["SPLOCS"]["verdict"] == "moves more" and v["SPLOCS"]["off"] == [0.3, 0.2] and not fr["met"]
+    # the oracle (best of four on the report summaries) would have answered SPLOCS with ours local
+    assert ranking(rep)["single"]["mean_error_std"]["SPLOCS"]["ours"][0] == "ours local"

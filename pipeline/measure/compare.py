@@ -184,6 +184,8 @@ def random_edits(methods: dict, ms, starts: np.ndarray, names: list[str], parts,
                          "drift_held_std": float(np.max(np.abs(r.after[held] - r.before[held]) / ed.scale[held]))
                          if held else 0.0,
                          "max_abs_w": float(np.abs(r.weights).max()),
+                         "free_coefficients": int(len(sp.columns(list(r.parts))) if sp.kind == "part-based"
+                                                  else sp.n_coefficients),
                          "at_bound": bool(np.any((np.abs(r.weights) >= ed.max_sigma - 1e-6)
                                                  & (np.abs(r.weights - W0[h]) > 1e-9))),
                          "inside_mm": float(disp[inside].mean()) if inside.any() else 0.0,
@@ -219,7 +221,8 @@ def _stats(rows: list[dict]) -> dict:
             "mean_joint_error_std": float(np.mean(g["joint_error_std"])),
             "p95_joint_error_std": float(np.percentile(g["joint_error_std"], 95)),
             "median_drift_held_std": float(np.median(g["drift_held_std"])),
-            "share_at_bound": float(np.mean(g["at_bound"])), "median_max_abs_w": float(np.median(g["max_abs_w"])),
+            "share_at_bound": float(np.mean(g["at_bound"])),
+            "mean_free_coefficients": float(np.mean(g["free_coefficients"])) if "free_coefficients" in g else float("nan"), "median_max_abs_w": float(np.median(g["max_abs_w"])),
             "median_inside_mm": float(np.median(g["inside_mm"])), "median_outside_mm": float(np.median(g["outside_mm"])),
             "median_outside_over_inside": float(np.median(ratio)), "mean_outside_over_inside": float(np.mean(ratio)),
             "median_seconds": float(np.median(g["seconds"])), "p95_seconds": float(np.percentile(g["seconds"], 95)),
@@ -242,6 +245,10 @@ def summarise(rows: list[dict]) -> dict:
 #: prescribed vector (request + held), both in std (so mm, deg and % edits pool), as means over
 #: the edits (the misses of the large edits are the tail a median hides), and the off-part movement.
 RANK_KEYS = ("mean_error_std", "mean_joint_error_std")
+#: The benchmark's control (``editors_for(control=True)``): our space, binding and solver with every
+#: part's coefficients free (``FaceEditor(mode="all")``): not a variant of ours (it is not local)
+#: nor a baseline; it tells a loss of the restriction to the edited parts from a loss of the model.
+CONTROL = "control: ours, every part free"
 OFF_KEY = "median_outside_over_inside_small_parts"
 
 
@@ -254,7 +261,7 @@ def ranking(summary: dict, tol: float = 0.005, tie: float = 1e-3, ours: list | N
     when no verdict of the regime is "higher" (ties allowed), ``strict`` when all are "lower".
     ``ours``: the variants that may answer (default every "ours ..." method)."""
     ours = [k for k in summary if k.startswith("ours")] if ours is None else list(ours)
-    others = [k for k in summary if not k.startswith("ours")]
+    others = [k for k in summary if not k.startswith(("ours", CONTROL))]
     out = {}
     for q in summary[ours[0]]["by_regime"]:
         R = {k: summary[k]["by_regime"][q] for k in summary}
@@ -274,6 +281,47 @@ def ranking(summary: dict, tol: float = 0.005, tie: float = 1e-3, ours: list | N
         vs = [v["verdict"] for key in RANK_KEYS for v in out[q][key].values()]
         out[q]["met"] = all(v in ("lower", "tie") for v in vs)
         out[q]["strict"] = all(v == "lower" for v in vs)
+    return out
+
+
+def choose_variant(summaries: dict, ours: list | None = None, tol: float = 0.005, tie: float = 1e-3) -> dict:
+    """Which one of our variants stands for "ours" in each regime, chosen on DEV_SEED groups
+    (``summaries``: {group: {method: summarise(...)}}) and then frozen for the report groups, so
+    the target's test there (``frozen_ranking``) makes no choice on the report data. Per regime,
+    the variant whose own verdicts (``ranking(summary, ours=[variant])``: its error against each
+    baseline's, when it moves off-part no more than the baseline) are "lower" or "tie" in the most
+    comparisons over the dev groups, baselines and both error measures; ties broken by the lowest
+    sum over the dev groups of mean request + whole-vector error (std). Returns {regime:
+    {"chosen": variant, "wins": {variant: n}, "score": {variant: x}, "comparisons": n}}."""
+    first = next(iter(summaries.values()))
+    ours = [k for k in first if k.startswith("ours")] if ours is None else list(ours)
+    rk = {g: {v: ranking(s, tol, tie, ours=[v]) for v in ours} for g, s in summaries.items()}
+    out = {}
+    for q in first[ours[0]]["by_regime"]:
+        wins = {v: sum(x["verdict"] in ("lower", "tie") for g in rk for key in RANK_KEYS
+                       for x in rk[g][v][q][key].values()) for v in ours}
+        score = {v: float(sum(s[v]["by_regime"][q][key] for s in summaries.values() for key in RANK_KEYS))
+                 for v in ours}
+        n = sum(len(rk[g][ours[0]][q][key]) for g in rk for key in RANK_KEYS)
+        out[q] = {"chosen": min(ours, key=lambda v: (-wins[v], score[v])), "wins": wins, "score": score,
+                  "comparisons": n}
+    return out
+
+
+def frozen_ranking(summary: dict, chosen: dict, tol: float = 0.005, tie: float = 1e-3) -> dict:
+    """The target's test with "ours" fixed per regime beforehand (``chosen``: {regime: variant},
+    e.g. ``choose_variant`` on DEV_SEED): ``ranking`` with that one variant as ours, regime by
+    regime. A variant that moves off-part more than a baseline (beyond ``tol``) is not compared
+    with it: verdict "moves more" (not met), with the variant's error and off-part movement."""
+    out = {}
+    for q, v in chosen.items():
+        R = ranking(summary, tol, tie, ours=[v])[q]
+        x = summary[v]["by_regime"][q]
+        for key in RANK_KEYS:
+            for b, e in R[key].items():
+                if e["ours"][0] is None:
+                    e.update(verdict="moves more", ours=[v, x[key]], off=[x[OFF_KEY], e["off"][1]])
+        out[q] = R
     return out
 
 
@@ -348,11 +396,12 @@ def comparison_figure(results: dict):
 
 
 def editors_for(ours_space, res, ms, base, train: np.ndarray, baselines: dict, corr: bool = True,
-                hold_weight: dict | None = None) -> dict:
+                hold_weight: dict | None = None, control: bool = False) -> dict:
     """{label: FaceEditor} for the comparison: ours local / global (each with and without
     correlation propagation) on ``res`` (a ``BindingResult``), and every baseline space with its
     own binding (same ridge code, all its coefficients) and the same held set (ours' selection).
-    ``hold_weight``: {label: lambda} per method (the editor's default 3 otherwise)."""
+    ``hold_weight``: {label: lambda} per method (the editor's default 3 otherwise). ``control``:
+    also ``CONTROL`` (ours with every part free, uncorrelated)."""
     from .binding import MeasurementBinding
     from .edit import FaceEditor
 
@@ -364,6 +413,8 @@ def editors_for(ours_space, res, ms, base, train: np.ndarray, baselines: dict, c
         if corr:
             k = f"ours {mode} + correlation"
             eds[k] = FaceEditor(ours_space, ms, res.binding, hold=hold, mode=mode, correlate=True, **hw(k))
+    if control:
+        eds[CONTROL] = FaceEditor(ours_space, ms, res.binding, hold=hold, mode="all", **hw(CONTROL))
     for name, sp in baselines.items():
         W = sp.coefficients(train)
         b = MeasurementBinding().fit(W, res.M_train, [sp.columns()] * len(ms), sp.std)

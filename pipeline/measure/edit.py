@@ -127,7 +127,8 @@ class FaceEditor:
     Parameters: ``space``, ``measurements`` (``MeasurementSet``), ``binding``
     (``MeasurementBinding`` fitted on the same space; its ``correlation_``, ``part_selected_`` and
     part bindings are used when present), ``hold`` (measurement names held when not asked for;
-    typically the selected ones), ``mode`` ("local" or "global"), ``correlate`` (eq. 4.11),
+    typically the selected ones), ``mode`` ("local" or "global"; "all": every part's coefficients
+    free, not a thesis mode: the benchmark's control for whole-face baselines), ``correlate`` (eq. 4.11),
     ``min_correlation``, ``propagate_weight``, ``hold_weight``, ``max_sigma``, ``tol``,
     ``max_blends``, ``method`` ("linear", "refine" or "binding"), ``priority`` ("lexicographic":
     the request first, eq. R after the first step; "weighted": eq. E at every step),
@@ -148,8 +149,8 @@ class FaceEditor:
             raise ValueError(f"method {method!r}: 'linear', 'refine' or 'binding'")
         if start not in ("jacobian", "binding"):
             raise ValueError(f"start {start!r}: 'jacobian' or 'binding'")
-        if mode not in ("local", "global"):
-            raise ValueError(f"mode {mode!r}: 'local' or 'global'")
+        if mode not in ("local", "global", "all"):
+            raise ValueError(f"mode {mode!r}: 'local', 'global' or 'all'")
         if priority not in ("lexicographic", "weighted"):
             raise ValueError(f"priority {priority!r}: 'lexicographic' or 'weighted'")
         self.space, self.ms, self.binding = space, measurements, binding
@@ -215,6 +216,8 @@ class FaceEditor:
             return {"S": list(deltas), "P": prop, "parts": [], "cols": self.space.columns(), "follow": follow}
         own = sorted({p for j in moving for p in ms.measurements[j].parts})
         parts = list(own)
+        if self.mode == "all":      # every part's coefficients free: the benchmark's control (not a thesis mode)
+            parts += [p for p in self.space.names if p not in parts]
         if self.mode == "global":
             sel = getattr(self.binding, "part_selected_", {}) or {}
             pc = getattr(self.binding, "part_coef_", None)

@@ -207,6 +207,14 @@ def write_binding_report(path, group: str, ms, res, space, model_ks, edits=(), e
                  "rest kept); off-part = outside / inside movement of edits of eye/nose/mouth/ear measurements.")
         summ = {k: summarise(v) for k, v in comparison.items()}
         rep.table(regime_table(summ), float_format="{:.4f}")
+        chosen = bench_choice()
+        if chosen and all(v in summ for v in chosen.values()):
+            from .compare import frozen_ranking
+
+            rep.text("The target's test with ours per regime as chosen on DEV_SEED by scripts/bench_measure.py ("
+                     + ", ".join(f"{q}: {v}" for q, v in chosen.items()) + "):")
+            rep.table(ranking_table(frozen_ranking(summ, chosen)))
+            rep.text("Oracle, not a result: the best of our four variants per comparison, picked on these edits:")
         rep.table(ranking_table(ranking(summ)))
         rep.matplotlib(comparison_figure(comparison), caption="random edits per method", width=1200)
     bench_comparison(rep)
@@ -220,6 +228,15 @@ BENCH_DIR = Path(__file__).resolve().parents[2] / "reports" / "bench"
 
 
 RANK_COLUMNS = {"mean_error_std": "request", "mean_joint_error_std": "whole vector"}
+
+
+def bench_choice(bench_dir: Path = BENCH_DIR) -> dict | None:
+    """{regime: variant}: which of our variants stands for "ours" per regime, as
+    ``scripts/bench_measure.py`` chose it on DEV_SEED (``measure.json``); None without one."""
+    try:
+        return json.loads((Path(bench_dir) / "measure.json").read_text())["ours_choice"]["chosen"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def regime_table(summary: dict) -> pd.DataFrame:
@@ -267,11 +284,18 @@ def bench_comparison(rep, bench_dir: Path = BENCH_DIR) -> bool:
              f"method, hold weight per method chosen on DEV_SEED; regimes: " + "; ".join(
                  f"{q}: {k} measurement(s), +-[{lo}, {hi}] std" for q, (k, lo, hi) in res["regimes"].items())
              + ". The target (ours has the lowest achieved error at equal or lower off-part movement), per baseline: "
-             "the best of our variants that moves outside its part no more than the baseline. Full tables: "
+             "the variant of ours chosen per regime on DEV_SEED, compared when it moves outside its part no more "
+             "than the baseline. Full tables: "
              "reports/bench/measure.md.")
     for g, r in res["groups"].items():
         rep.text(f"Group '{g}' ({r['n_train']} training / {r['n_val']} held-out heads, {len(r['selected'])} selected "
                  f"measurements):")
+        if "ranking_frozen" in r:
+            rep.text("Ours per regime chosen on DEV_SEED and frozen (" + ", ".join(
+                f"{q}: {v}" for q, v in r["ours_per_regime"].items()) + "):")
+            rep.table(ranking_table(r["ranking_frozen"]))
+            rep.text("Oracle, not a result: the best of our four variants per comparison, picked on the report "
+                     "heads themselves:")
         rep.table(ranking_table(r["ranking"]))
         rep.table(regime_table(r["summary"]), float_format="{:.4f}")
         png = Path(bench_dir) / r.get("plot", f"measure_{g.replace(' ', '_')}.png")
