@@ -292,11 +292,12 @@ def markdown(res: dict) -> str:
                 f"; the control (ours with every part free, off-part {100 * xc[OFF_KEY]:.0f} %) reaches {_f(xc[key])}: " +
                 ("the loss is the restriction to the edited parts (a property of the comparison)"
                  if xc[key] <= xb[key] + 1e-3 else
-                 "higher than B even unrestricted, so the restriction does not explain it (a loss of the space, the "
-                 "binding or the solver's weights: the control " + ("also loses to ours restricted, more free "
-                                                                   "coefficients moving more held measurements under "
-                                                                   "the same hold weight and ridge)"
-                                                                   if xc[key] > xo[key] + 1e-3 else "is no better)")))
+                 f"higher than B even unrestricted (the control at its own DEV_SEED hold weight, lambda "
+                 f"{res['hold_weights']['chosen'].get(CONTROL, float('nan')):g}, ours {res['hold_weights']['chosen'][o]:g}"
+                 f"), so the restriction alone does not explain it; the whole vector trades against the request "
+                 f"through the hold weight (DEV_SEED, {o}: " + ", ".join(
+                     f"lambda {float(lam):g} request {x[0]:.3f} / whole {x[1]:.3f}"
+                     for lam, x in res["hold_weights"]["mean_request_and_whole_vector"][o].items()) + ")"))
         why = (f"ours moves off-part more than B ({100 * xo[OFF_KEY]:.0f} vs {100 * xb[OFF_KEY]:.0f} %)"
                if v["verdict"] == "moves more" else
                f"{b} moves the face outside the edited part by {100 * xb[OFF_KEY]:.0f} % of the inside movement "
