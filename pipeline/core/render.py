@@ -151,14 +151,17 @@ class MeshRenderer:
         ``gc.collect()`` over every object of the process (0.1-0.15 s CPU in a landmark stage
         holding a scan and the base model, per renderer closed); the objects alive before the
         call are frozen for its duration (``gc.freeze``), so that collection only looks at what
-        the teardown released, and the next ordinary collection sees them all again."""
+        the teardown released, and the next ordinary collection sees them all again (unless the
+        caller had frozen objects itself: its freeze is left as it was)."""
         import gc
 
+        caller_froze = gc.get_freeze_count() > 0
         gc.freeze()
         try:
             self.renderer.delete()
         finally:
-            gc.unfreeze()
+            if not caller_froze:
+                gc.unfreeze()
 
     def __enter__(self):
         return self
