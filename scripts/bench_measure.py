@@ -111,7 +111,7 @@ def dev_hold_weights(dev: dict, parts, ms, base, n_edits: int) -> dict:
     lambda = rho) and trade the request away; the request error alone would push it to 0 (the
     held measurements free); their sum keeps both."""
     t = time.process_time()
-    err, parts_ = {}, {}
+    err, parts_, per = {}, {}, {}
     for g, (val, hold, eds) in dev.items():
         for lam in HOLD_WEIGHTS:
             for e in eds.values():
@@ -119,6 +119,10 @@ def dev_hold_weights(dev: dict, parts, ms, base, n_edits: int) -> dict:
             rows = random_edits(eds, ms, val, hold, parts, base.face_mask, n_edits=n_edits, seed=DEV_SEED,
                                 progress_every=0)
             for k, v in rows.items():
+                for q in REGIMES:       # per group and regime: (mean request, mean whole vector) at this lambda
+                    rq = [(r["error_std"], r["joint_error_std"]) for r in v if r["regime"] == q]
+                    if rq:
+                        per.setdefault(g, {}).setdefault(q, {}).setdefault(k, {})[str(lam)] = np.mean(rq, 0).tolist()
                 err.setdefault(k, {}).setdefault(str(lam), []).extend(r["error_std"] + r["joint_error_std"] for r in v)
                 parts_.setdefault(k, {}).setdefault(str(lam), []).extend((r["error_std"], r["joint_error_std"]) for r in v)
             log.info("dev hold weight %s, %s: %s", lam, g, {k: round(float(np.mean(v[str(lam)])), 4) for k, v in err.items()})
@@ -126,7 +130,15 @@ def dev_hold_weights(dev: dict, parts, ms, base, n_edits: int) -> dict:
     split = {k: {lam: np.mean(x, axis=0).tolist() for lam, x in v.items()} for k, v in parts_.items()}
     chosen = {k: float(min(v, key=v.get)) for k, v in table.items()}
     return {"edits_per_group": n_edits, "mean_score": table, "mean_request_and_whole_vector": split, "chosen": chosen,
-            "cpu_seconds": time.process_time() - t}
+            "per_regime": per, "cpu_seconds": time.process_time() - t}
+
+
+def pareto(curve_ours: dict, curve_b: dict) -> list:
+    """The hold weights of ours (``{lambda: (request, whole vector)}``) whose point no hold weight of
+    B dominates (B no higher in both errors and lower in one): empty when B dominates ours at
+    every hold weight, so no choice of lambda would close the gap."""
+    return [lo for lo, (a, b) in curve_ours.items()
+            if not any(x <= a and y <= b and (x < a or y < b) for x, y in curve_b.values())]
 
 
 def dev_variant_choice(dev: dict, parts, ms, base, n_edits: int, hold_weight: dict) -> dict:
@@ -306,6 +318,24 @@ def markdown(res: dict) -> str:
         L.append(f"- {g} / {q} / {'request' if key == 'mean_error_std' else 'whole vector'} vs {b}: {o} "
                  f"{_f(xo[key])} vs {_f(xb[key])}; at the bound {100 * xo['share_at_bound']:.0f} vs "
                  f"{100 * xb['share_at_bound']:.0f} %; {why}.")
+    pr = res["hold_weights"].get("per_regime")
+    if pr and miss:
+        L += ["", f"Is a miss only the hold weight's trade-off point? DEV_SEED ({res['hold_weights']['edits_per_group']} "
+                  "edits per group, a quarter per regime), every hold weight of the grid: the hold weights at which ours' "
+                  "(mean request, mean whole vector) is dominated by no hold weight of B (B no higher in both):", ""]
+        seen = set()
+        for g, q, key, b, v in miss:
+            if (g, q, b) in seen or g not in pr:
+                continue
+            seen.add((g, q, b))
+            o = res["groups"][g]["ours_per_regime"][q]
+            free = pareto(pr[g][q][o], pr[g][q][b])
+            L.append(f"- {g} / {q}, {o} vs {b}: " + (
+                "none: B dominates ours at every hold weight (" + ", ".join(
+                    f"lambda {float(lam):g} {x[0]:.3f} / {x[1]:.3f}" for lam, x in pr[g][q][o].items()) + f"; {b} " +
+                ", ".join(f"lambda {float(lam):g} {x[0]:.3f} / {x[1]:.3f}" for lam, x in pr[g][q][b].items()) +
+                "), so no choice of lambda closes it" if not free else
+                "lambda " + ", ".join(f"{float(x):g}" for x in free) + ": a trade-off point B does not dominate"))
     single_tie = all(v["verdict"] == "tie" for r in res["groups"].values()
                      for v in r["ranking_frozen"]["single"]["mean_error_std"].values())
     if single_tie:
