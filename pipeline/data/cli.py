@@ -78,6 +78,11 @@ def _run(args) -> int:
 
     from .synth import SynthConfig
 
+    import gc
+
+    from ..face.stage_cli import import_long_lived
+
+    import_long_lived("trimesh", "open3d", "scipy.spatial")
     out = Path(args.out)
     cfg = SynthConfig(open_mouth_fraction=args.open_mouth_fraction, poisson_depth=args.poisson_depth,
                       n_points=args.points)
@@ -87,6 +92,7 @@ def _run(args) -> int:
     if not args.only or args.manifest:
         p = write_manifest(out, args.n)
         log.info("manifest: %s", p)
+    gc.freeze()  # the process ends: no final walk over everything still alive
     return 0
 
 

@@ -25,11 +25,17 @@ import numpy as np
 log = logging.getLogger("scan3dmm.wrap")
 
 
-def _run_on_wrap(stage: str, args, body) -> int:
+def _run_on_wrap(stage: str, args, body, long_lived=("trimesh",)) -> int:
     """Run ``body(st, wrap_status, wrap_dir, out)`` as the recorded stage ``stage`` on the wrap
-    record ``args.wrap`` (one BLAS thread, as every per-scan stage)."""
+    record ``args.wrap`` (one BLAS thread, as every per-scan stage; the libraries ``long_lived``
+    imported first and set aside from the garbage collector, ``face.stage_cli.import_long_lived``)."""
+    import gc
+
     from ..core.status import read_status, require_ok, run_stage
     from ..core.threads import one_blas_thread
+    from ..face.stage_cli import import_long_lived
+
+    import_long_lived(*long_lived)
 
     wrap_in = Path(args.wrap)
     out = Path(args.out)
@@ -41,6 +47,7 @@ def _run_on_wrap(stage: str, args, body) -> int:
 
     with one_blas_thread():
         run_stage(stage, scan_id, out, fn, args.record_failure)
+    gc.freeze()  # the process ends: no final walk over everything still alive
     return 0
 
 
@@ -87,7 +94,8 @@ def cmd_texture(args) -> int:
         st.outputs.update({"mesh": "textured.obj", "material": "textured.mtl", "preview": "preview.png"})
         st.metrics["wrap"] = str(wdir.resolve())
 
-    return _run_on_wrap("texture", args, fn)
+    # core.render before pyrender: it sets PYOPENGL_PLATFORM before OpenGL is imported
+    return _run_on_wrap("texture", args, fn, ("trimesh", "open3d", "cv2", "pipeline.core.render", "pyrender"))
 
 
 def cmd_stabilize(args) -> int:
