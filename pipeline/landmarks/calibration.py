@@ -35,16 +35,16 @@ def calibration_key(base, poses_base, width, height, yfov, detector: str, msaa) 
     """Digest of what the grey base calibration depends on: the base mesh, the cameras, the
     image size, field of view and anti-aliasing, the detector settings and the dlib model."""
     import dlib
-    import face_recognition_models
 
     from ..face.base_model import load_demo_extras
+    from .detect import predictor_path
 
     h = hashlib.sha1()
     ex = load_demo_extras()  # the eyeballs rendered with the base head
     for a in (base.vertices, base.faces, base.landmarks68, ex["vertices"], ex["faces"], ex["part"],
               np.round(np.stack(poses_base), 6)):
         h.update(np.ascontiguousarray(a).tobytes())
-    model = face_recognition_models.pose_predictor_model_location()
+    model = predictor_path()
     h.update(f"{width}x{height}:{yfov:.6f}:{msaa}:{detector}:{dlib.__version__}:{os.path.getsize(model)}:v1".encode())
     return h.hexdigest()[:16]
 

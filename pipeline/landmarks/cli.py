@@ -121,6 +121,27 @@ def landmarks_one(scan: str, out: str, record_failure: bool = False, scan_id: st
     return run_stage("landmarks", sid, out, work, record_failure=record_failure)
 
 
+def _open3d_without_plotly_drawing() -> None:
+    """``import open3d`` imports ``open3d.visualization.draw_plotly`` (its Dash web viewer:
+    dash, plotly, pydantic), 0.5 s of the 1.16 s CPU the import costs, for drawing functions
+    this stage never calls (its one use of open3d is the closest-point index,
+    ``geometry.closest``). Unless open3d is imported already, that module is registered as a
+    stand-in whose three functions raise when called; the rest of open3d is its own."""
+    import sys
+    import types
+
+    name = "open3d.visualization.draw_plotly"
+    if "open3d" in sys.modules or name in sys.modules:
+        return
+
+    def not_loaded(*args, **kwargs):
+        raise RuntimeError(f"{name} is not loaded by scan3dmm landmarks (pipeline.landmarks.cli)")
+
+    stub = types.ModuleType(name, "open3d's plotly drawing, not loaded (pipeline.landmarks.cli)")
+    stub.get_plotly_fig = stub.draw_plotly = stub.draw_plotly_server = not_loaded
+    sys.modules[name] = stub
+
+
 def _import_long_lived() -> None:
     """The stage's libraries imported one by one, each set aside from the cyclic garbage
     collector once loaded (``gc.freeze``): their modules, classes and functions live to the end
@@ -129,12 +150,13 @@ def _import_long_lived() -> None:
     0.08 / 0.15 s in the imports of trimesh, open3d and pyrender and 0.14 s in the
     interpreter's final one at exit; 0.40-0.46 s of collections in all). Only the command
     does this (one scan per process); ``ScanLandmarker.fit`` sets aside and hands back around
-    its own work."""
+    its own work. open3d comes without its plotly drawing (``_open3d_without_plotly_drawing``)."""
     import gc
 
     gc.freeze()           # the CLI's own imports
     import trimesh  # noqa: F401
     gc.freeze()
+    _open3d_without_plotly_drawing()
     import open3d  # noqa: F401
     gc.freeze()
     from ..core import render  # noqa: F401  (sets PYOPENGL_PLATFORM before OpenGL is imported)

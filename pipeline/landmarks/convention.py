@@ -49,15 +49,15 @@ def settings_key(est, width: int, height: int, yfov: float, msaa: int) -> str:
     import os
 
     import dlib
-    import face_recognition_models
 
     from ..face.base_model import load_base
+    from .detect import predictor_path
 
     base = load_base()
     h = hashlib.sha1()
     for a in (base.vertices, base.landmarks68, np.round(np.stack(est.refine_poses(base, yfov)), 6)):
         h.update(np.ascontiguousarray(a).tobytes())
-    model = face_recognition_models.pose_predictor_model_location()
+    model = predictor_path()
     # "0:False" and the second "0": the retired test-time augmentation and eyelid-depth settings,
     # as the stored table was keyed
     h.update(f"{width}x{height}:{yfov:.6f}:{msaa}:{est.threshold}:{est.detect_scale}:0:"

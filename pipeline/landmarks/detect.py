@@ -47,12 +47,24 @@ def face_detector():
     return det
 
 
+def predictor_path() -> str:
+    """The iBUG 68-point model file of ``face-recognition-models``: the path its
+    ``pose_predictor_model_location()`` gives, found without importing the package (its import
+    loads ``pkg_resources``: 0.1 s CPU for one path)."""
+    import importlib.util
+    import os
+
+    spec = importlib.util.find_spec("face_recognition_models")
+    if spec is None or not spec.submodule_search_locations:
+        raise ImportError("face-recognition-models is not installed (the 68-point landmark model)")
+    return os.path.join(list(spec.submodule_search_locations)[0], "models", "shape_predictor_68_face_landmarks.dat")
+
+
 @lru_cache(maxsize=1)
 def shape_predictor():
     import dlib
-    import face_recognition_models
 
-    return dlib.shape_predictor(face_recognition_models.pose_predictor_model_location())
+    return dlib.shape_predictor(predictor_path())
 
 
 def detect_face(img: np.ndarray, upsample: int = 0, threshold: float = -0.5):
