@@ -135,6 +135,10 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger("scan3dmm").debug("traceback", exc_info=True)
         print(error_line(args.stage, exc), file=sys.stderr)
         return 1
+    if argv is None:   # this process is the command: it ends here, no final walk over what is alive
+        import gc
+
+        gc.freeze()
     return int(rc or 0)
 
 

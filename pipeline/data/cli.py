@@ -78,21 +78,18 @@ def _run(args) -> int:
 
     from .synth import SynthConfig
 
-    import gc
+    from ..core.process import long_lived_imports
 
-    from ..face.stage_cli import import_long_lived
-
-    import_long_lived("trimesh", "open3d", "scipy.spatial")
     out = Path(args.out)
     cfg = SynthConfig(open_mouth_fraction=args.open_mouth_fraction, poisson_depth=args.poisson_depth,
                       n_points=args.points)
     idx = [int(s.lstrip("s")) for s in args.only] if args.only else list(range(args.n))
-    for i in tqdm(idx, desc="demo scans", disable=args.quiet or len(idx) < 2):
-        write_scan(i, out, args.seed, args.n, cfg, record_failure=args.record_failure)
+    with long_lived_imports("trimesh", "open3d", "scipy.spatial"):
+        for i in tqdm(idx, desc="demo scans", disable=args.quiet or len(idx) < 2):
+            write_scan(i, out, args.seed, args.n, cfg, record_failure=args.record_failure)
     if not args.only or args.manifest:
         p = write_manifest(out, args.n)
         log.info("manifest: %s", p)
-    gc.freeze()  # the process ends: no final walk over everything still alive
     return 0
 
 

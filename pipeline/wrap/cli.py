@@ -62,14 +62,10 @@ def cmd_wrap(args) -> int:
         st.metrics.update({"scan_mesh": str(Path(mesh_path).resolve()), "landmarks": str(Path(lm_path).resolve()),
                            "raw_to_base": lms.raw_to_base})
 
-    import gc
+    from ..core.process import long_lived_imports
 
-    from ..face.stage_cli import import_long_lived
-
-    import_long_lived("trimesh", "open3d", "scipy.sparse")
-    with one_blas_thread():
+    with long_lived_imports("trimesh", "open3d", "scipy.sparse"), one_blas_thread():
         run_stage("wrap", _scan_id(args, scan), out, fn, args.record_failure)
-    gc.freeze()  # the process ends: no final walk over everything still alive
     return 0
 
 

@@ -28,14 +28,10 @@ log = logging.getLogger("scan3dmm.wrap")
 def _run_on_wrap(stage: str, args, body, long_lived=("trimesh",)) -> int:
     """Run ``body(st, wrap_status, wrap_dir, out)`` as the recorded stage ``stage`` on the wrap
     record ``args.wrap`` (one BLAS thread, as every per-scan stage; the libraries ``long_lived``
-    imported first and set aside from the garbage collector, ``face.stage_cli.import_long_lived``)."""
-    import gc
-
+    imported first and set aside from the garbage collector, ``core.process.long_lived_imports``)."""
+    from ..core.process import long_lived_imports
     from ..core.status import read_status, require_ok, run_stage
     from ..core.threads import one_blas_thread
-    from ..face.stage_cli import import_long_lived
-
-    import_long_lived(*long_lived)
 
     wrap_in = Path(args.wrap)
     out = Path(args.out)
@@ -45,9 +41,8 @@ def _run_on_wrap(stage: str, args, body, long_lived=("trimesh",)) -> int:
         wst, wdir = require_ok(wrap_in)
         body(st, wst, wdir, out)
 
-    with one_blas_thread():
+    with long_lived_imports(*long_lived), one_blas_thread():
         run_stage(stage, scan_id, out, fn, args.record_failure)
-    gc.freeze()  # the process ends: no final walk over everything still alive
     return 0
 
 
