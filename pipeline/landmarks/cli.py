@@ -142,39 +142,17 @@ def _open3d_without_plotly_drawing() -> None:
     sys.modules[name] = stub
 
 
-def _import_long_lived() -> None:
-    """The stage's libraries imported one by one, each set aside from the cyclic garbage
-    collector once loaded (``gc.freeze``): their modules, classes and functions live to the end
-    of the process, and the full collections that their imports and the fit trigger would
-    otherwise walk all of them again (measured on a demo scan: four full collections, 0.04 /
-    0.08 / 0.15 s in the imports of trimesh, open3d and pyrender and 0.14 s in the
-    interpreter's final one at exit; 0.40-0.46 s of collections in all). Only the command
-    does this (one scan per process); ``ScanLandmarker.fit`` sets aside and hands back around
-    its own work. open3d comes without its plotly drawing (``_open3d_without_plotly_drawing``)."""
-    import gc
-
-    gc.freeze()           # the CLI's own imports
-    import trimesh  # noqa: F401
-    gc.freeze()
-    _open3d_without_plotly_drawing()
-    import open3d  # noqa: F401
-    gc.freeze()
-    from ..core import render  # noqa: F401  (sets PYOPENGL_PLATFORM before OpenGL is imported)
-    import pyrender  # noqa: F401
-    gc.freeze()
-
-
 def _run(args) -> int:
-    import gc
-
+    from ..core.process import long_lived_imports
     from ..core.threads import one_blas_thread
 
-    _import_long_lived()
-    with one_blas_thread():
+    _open3d_without_plotly_drawing()
+    # the stage's libraries set aside from the cyclic GC (``core.process``); pipeline.core.render
+    # before pyrender: it sets PYOPENGL_PLATFORM before OpenGL is imported
+    with long_lived_imports("trimesh", "open3d", "pipeline.core.render", "pyrender"), one_blas_thread():
         landmarks_one(args.scan, args.out, record_failure=args.record_failure, scan_id=args.id,
                       n_views=args.views, ears=not args.no_ears, ear_method=args.ear_method,
                       model_fit=args.model_fit, cavity=args.cavity_mm, hole_mm=args.hole_mm)
-    gc.freeze()  # the process ends: no final walk over everything still alive
     return 0
 
 
