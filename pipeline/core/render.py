@@ -10,34 +10,10 @@ import os
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-import sys  # noqa: E402
-import types  # noqa: E402
 from contextlib import contextmanager  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 
 import numpy as np  # noqa: E402
-
-
-def _without_interactive_viewer() -> None:
-    """``import pyrender`` also imports its interactive window (``pyrender.viewer``: pyglet and
-    its GL bindings), 0.2-0.27 s CPU in every process that renders, for a window that headless
-    offscreen rendering never opens. Unless something imported it already, ``pyrender.viewer``
-    is registered as a module whose ``Viewer`` says so when used; everything offscreen
-    (``OffscreenRenderer``, scenes, meshes) is pyrender's own, unchanged."""
-    if "pyrender" in sys.modules or "pyrender.viewer" in sys.modules:
-        return
-
-    class Viewer:  # noqa: D401 - stands in for pyrender.viewer.Viewer
-        def __init__(self, *args, **kwargs):
-            raise RuntimeError("pyrender's interactive Viewer is not loaded by scan3dmm (headless renders only, "
-                               "pipeline.core.render); import pyrender.viewer before pipeline.core.render to use it")
-
-    stub = types.ModuleType("pyrender.viewer", "pyrender's interactive viewer, not loaded (pipeline.core.render)")
-    stub.Viewer = Viewer
-    sys.modules["pyrender.viewer"] = stub
-
-
-_without_interactive_viewer()
 
 
 def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:

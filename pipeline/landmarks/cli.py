@@ -121,32 +121,10 @@ def landmarks_one(scan: str, out: str, record_failure: bool = False, scan_id: st
     return run_stage("landmarks", sid, out, work, record_failure=record_failure)
 
 
-def _open3d_without_plotly_drawing() -> None:
-    """``import open3d`` imports ``open3d.visualization.draw_plotly`` (its Dash web viewer:
-    dash, plotly, pydantic), 0.5 s of the 1.16 s CPU the import costs, for drawing functions
-    this stage never calls (its one use of open3d is the closest-point index,
-    ``geometry.closest``). Unless open3d is imported already, that module is registered as a
-    stand-in whose three functions raise when called; the rest of open3d is its own."""
-    import sys
-    import types
-
-    name = "open3d.visualization.draw_plotly"
-    if "open3d" in sys.modules or name in sys.modules:
-        return
-
-    def not_loaded(*args, **kwargs):
-        raise RuntimeError(f"{name} is not loaded by scan3dmm landmarks (pipeline.landmarks.cli)")
-
-    stub = types.ModuleType(name, "open3d's plotly drawing, not loaded (pipeline.landmarks.cli)")
-    stub.get_plotly_fig = stub.draw_plotly = stub.draw_plotly_server = not_loaded
-    sys.modules[name] = stub
-
-
 def _run(args) -> int:
     from ..core.process import long_lived_imports
     from ..core.threads import one_blas_thread
 
-    _open3d_without_plotly_drawing()
     # the stage's libraries set aside from the cyclic GC (``core.process``); pipeline.core.render
     # before pyrender: it sets PYOPENGL_PLATFORM before OpenGL is imported
     with long_lived_imports("trimesh", "open3d", "pipeline.core.render", "pyrender"), one_blas_thread():
