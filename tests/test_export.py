@@ -206,3 +206,15 @@ def test_every_glb_of_the_demo_build_validates(demo_build):
         assert all(np.isfinite(e["pm2"]["exact_max_mm"]) and e["pm1"]["exact_max_mm"] <= e["pm2"]["exact_max_mm"] + 1e-3
                    for e in local), [(e["pm1"]["exact_max_mm"], e["pm2"]["exact_max_mm"]) for e in local]
         assert max(e["pm2"]["exact_max_mm"] for e in local) > 0.05
+        # no dead slider: every exported one moves some vertex by DEAD_SLIDER_MM at 1 std, and the
+        # ones the export skipped (named in the record with the reason) are not in the GLB
+        from pipeline.export.model_glb import DEAD_SLIDER_MM
+
+        skipped = rec["metrics"].get("sliders_skipped", {})
+        assert not set(skipped) & {t["name"] for t in sl}
+        assert all("not exported" in why for why in skipped.values()), skipped
+        targets = m["primitives"][0]["targets"]
+        for k, t in enumerate(m["extras"]["targets"]):
+            if t["kind"] == "measurement":
+                moved_mm = np.linalg.norm(np.asarray(targets[k], float), axis=1).max() * 1000.0 * t["std"]
+                assert moved_mm >= DEAD_SLIDER_MM, (t["name"], moved_mm)
