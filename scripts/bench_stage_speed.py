@@ -13,7 +13,8 @@ imports; the figure is the median over the repeats, summed over the scans.
 
 Outputs are compared file by file (the two sides' output folders of each stage): identical
 bytes, else per kind: meshes (OBJ / PLY) max vertex difference (mm; same vertex count), PNG
-PSNR (dB), JSON / NPZ max absolute numeric difference; ``status.json`` files are skipped
+PSNR (dB), JSON (run-time fields ``timings`` / ``seconds`` left out: a JSON equal but for them
+counts as identical) / NPZ max absolute numeric difference; ``status.json`` files are skipped
 (timings). Scans: the demo dataset's (seed 0 of the build); the settings changed here were
 chosen on s000-s001 (dev), the table is measured on ``--scans`` (default s002 s003, report).
 
@@ -117,9 +118,13 @@ def _mesh_vertices(path: Path) -> np.ndarray:
     return np.asarray(m.vertices, float)
 
 
+RUN_TIME_KEYS = ("timings", "seconds")   # how long a run took: differs between any two runs
+
+
 def _numbers(obj) -> list[float]:
+    """The numbers of a JSON value in order, the run-time fields (``RUN_TIME_KEYS``) left out."""
     if isinstance(obj, dict):
-        return [x for v in obj.values() for x in _numbers(v)]
+        return [x for k, v in obj.items() if k not in RUN_TIME_KEYS for x in _numbers(v)]
     if isinstance(obj, list):
         return [x for v in obj for x in _numbers(v)]
     return [float(obj)] if isinstance(obj, (int, float)) and not isinstance(obj, bool) else []
@@ -154,8 +159,13 @@ def compare_outputs(a: Path, b: Path) -> dict:
                         f"PSNR {10 * np.log10(255.0 ** 2 / mse):.1f} dB, {(ia != ib).any(-1).mean() * 100 if ia.ndim == 3 else (ia != ib).mean() * 100:.3f}% of pixels differ")
             elif ext == ".json":
                 na, nb = _numbers(json.loads(fa.read_text())), _numbers(json.loads(fb.read_text()))
-                what = (f"max numeric difference {np.abs(np.subtract(na, nb)).max():.3g}" if len(na) == len(nb)
-                        else "different structure")
+                if len(na) != len(nb):
+                    what = "different structure"
+                elif na == nb:
+                    res["identical"] += 1   # equal but for the run-time fields
+                    continue
+                else:
+                    what = f"max numeric difference {np.abs(np.subtract(na, nb)).max():.3g}"
             elif ext == ".npz":
                 za, zb = np.load(fa, allow_pickle=False), np.load(fb, allow_pickle=False)
                 d = [float(np.abs(za[k].astype(float) - zb[k].astype(float)).max()) for k in za.files
