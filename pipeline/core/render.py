@@ -153,15 +153,10 @@ class MeshRenderer:
         call are frozen for its duration (``gc.freeze``), so that collection only looks at what
         the teardown released, and the next ordinary collection sees them all again (unless the
         caller had frozen objects itself: its freeze is left as it was)."""
-        import gc
+        from .process import set_aside_from_gc
 
-        caller_froze = gc.get_freeze_count() > 0
-        gc.freeze()
-        try:
+        with set_aside_from_gc():
             self.renderer.delete()
-        finally:
-            if not caller_froze:
-                gc.unfreeze()
 
     def __enter__(self):
         return self

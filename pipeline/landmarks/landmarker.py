@@ -68,16 +68,15 @@ mm)^2)``), times 0.5 for points recovered from background pixels.
 """
 from __future__ import annotations
 
-import gc
 import logging
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..face.base_model import INNER51, JAW, load_base
 from ..clean.working import cluster_decimate
+from ..core.process import set_aside_from_gc
 from ..core.progress import progress
 from ..core.render import MeshRenderer
 from ..core.status import StageError
@@ -90,23 +89,6 @@ from .detect import NO_FACE, apply_affine, detect_face, predict_landmarks, rotat
 from .fusion import fuse_modalities, view_spread
 
 log = logging.getLogger("scan3dmm.landmarks")
-
-
-@contextmanager
-def _long_lived_set_aside():
-    """The objects alive on entry (the imported libraries, the scan, the base model, the
-    renderer) set aside from the cyclic garbage collector for the block (``gc.freeze``): every
-    full collection of the fit would walk them all again (~0.1 s CPU each, 0.2 s a fit). On
-    exit they are handed back (``gc.unfreeze``), so a process fitting many scans collects
-    whatever of them became garbage as before (unless the caller had frozen objects itself: a
-    freeze is the caller's to undo)."""
-    caller_froze = gc.get_freeze_count() > 0
-    gc.freeze()
-    try:
-        yield
-    finally:
-        if not caller_froze:
-            gc.unfreeze()
 
 
 @dataclass
@@ -352,7 +334,7 @@ class ScanLandmarker:
         # (``set_mesh``, ``resize``) the detailed copy at ``detect_size`` for every later view: the
         # same pictures as a renderer per step, without a second EGL context, shader compile and
         # teardown.
-        with MeshRenderer(fast, self.view_size, self.view_size, msaa=0) as R, _long_lived_set_aside():
+        with MeshRenderer(fast, self.view_size, self.view_size, msaa=0) as R, set_aside_from_gc():
             poses, scores, quarter, results = self.score_views(R, center, radius)
             images = [r.color for r in results] if self.keep_images else []
             T["views"] = time.perf_counter() - t

@@ -214,7 +214,7 @@ class OptimalStepNICP:
         if mod is None:
             return spd_factor(A)
         try:
-            if getattr(self, "_block_symbolic", None) is None:
+            if self._block_symbolic is None:
                 n = self.n_
                 G = (abs(self.K_[::4, ::4]) + sp.identity(n)).tocsc()   # the vertex graph, with the diagonal
                 p = mod.analyze(G, ordering_method="nesdis", mode="simplicial").P()
